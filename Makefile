@@ -1,0 +1,39 @@
+# hybridpoint: `make demo` runs the main job on built-in sample data, `make test` the tests.
+# Both create .venv and install the project into it on first use.
+PYTHON ?= python3
+VENV   ?= .venv
+# torch is installed first, on its own line, so that the build you want is the one you get:
+# the default pins the release these machines carry as a CPU wheel; on a GPU box use e.g.
+#   make TORCH_SPEC="torch --index-url https://download.pytorch.org/whl/cu124"
+TORCH_SPEC ?= torch==2.13.0
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.hybridpoint-installed
+DEMO_OUT ?= runs/demo
+
+.PHONY: venv test demo bench clean help
+
+help:
+	@echo "make demo   - run the demo pipeline on built-in data (outputs in $(DEMO_OUT)/)"
+	@echo "make test   - run the test suite"
+	@echo "make bench  - run the benchmarks in bench/"
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade --quiet pip
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet $(TORCH_SPEC)
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+demo: $(STAMP)
+	$(PY) -m pipelines.demo --out $(DEMO_OUT)
+
+bench: $(STAMP)
+	for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

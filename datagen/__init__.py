@@ -1,0 +1,1 @@
+"""hybrid-datagen: hybrid fisheye/perspective training data (imports hybridpoint, never the reverse)."""
