@@ -1,0 +1,53 @@
+"""`hybrid-match`: match one fisheye image with one perspective image. Only parses and calls."""
+
+from __future__ import annotations
+
+import click
+
+from .common import run_cli
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("fisheye", type=click.Path(dir_okay=False))
+@click.argument("perspective", type=click.Path(dir_okay=False))
+@click.option("--camera", "camera_path", required=True, type=click.Path(dir_okay=False), help="Fisheye camera: camera JSON, OCamCalib calib_results.txt or KITTI-360 yaml.")
+@click.option("--checkpoint", default=None, help="HybridPoint checkpoint (for --method ours).")
+@click.option("--method", default="ours", show_default=True, help="ours, sift, orb, akaze, brisk (or LABEL=CHECKPOINT).")
+@click.option("--perspective-K", "perspective_k", default=None, help="Perspective intrinsics: fx,fy,cx,cy or a JSON file (needed by --estimate).")
+@click.option("--estimate", is_flag=True, help="Fit the ray-space homography (or rotation) with RANSAC on rays; report inliers.")
+@click.option("--model", type=click.Choice(["homography", "rotation"]), default="homography", show_default=True, help="What --estimate fits.")
+@click.option("--threshold", type=float, default=3.0, show_default=True, help="RANSAC inlier threshold, perspective pixels.")
+@click.option("--max-fisheye", type=int, default=1000, show_default=True, help="Top fisheye keypoints by score.")
+@click.option("--max-perspective", type=int, default=300, show_default=True, help="Top perspective keypoints by score.")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder (matches.json, matches.png).")
+def match_cmd(fisheye, perspective, camera_path, checkpoint, method, perspective_k, estimate, model, threshold, max_fisheye, max_perspective, out_dir):
+    """Detect, describe and match keypoints between a fisheye and a perspective image.
+
+    Prints the number of matches; writes OUT/matches.json and OUT/matches.png.
+
+    \b
+    Example:
+      hybrid-match fe.png persp.png --camera camera.json --checkpoint runs/train/last.pt --out runs/match
+      hybrid-match fe.png persp.png --camera calib_results.txt --checkpoint last.pt \\
+          --perspective-K 500,500,319.5,239.5 --estimate --model rotation --out runs/match
+    """
+    from ..eval.estimate import EstimateConfig
+    from ..eval.matching import MatchConfig, match_images, parse_K
+
+    K = parse_K(perspective_k) if perspective_k else None
+    cfg = MatchConfig(method=method, checkpoint=checkpoint or "", max_fisheye=max_fisheye, max_perspective=max_perspective,
+                      estimate=estimate, estimate_cfg=EstimateConfig(model=model, threshold_px=threshold))
+    res = match_images(fisheye, perspective, camera_path, out_dir, cfg, K)
+    click.echo(f"{res['num_matches']} matches ({res['keypoints'][0]} fisheye / {res['keypoints'][1]} perspective keypoints)")
+    if "estimate" in res:
+        e = res["estimate"]
+        err = "n/a" if e["mean_inlier_error_px"] is None else f"{e['mean_inlier_error_px']:.2f}"
+        click.echo(f"{e['model']}: {e['inliers']}/{e['matches']} inliers, mean inlier error {err} px")
+
+
+def main(argv=None):
+    run_cli(match_cmd, "hybrid-match", argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,141 @@
+"""Descriptor matching: mutual nearest neighbours, L2 for float, Hamming for packed binary.
+
+The same matcher serves every method (ours, OpenCV, learned baselines) in
+``hybrid-eval`` and ``hybrid-match``. Plain numpy with index-order tie-breaking, so
+the matches are deterministic (tests check it against cv2.BFMatcher with crossCheck).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _hamming_distances(d1: np.ndarray, d2: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """(N1, N2) Hamming distances between packed uint8 descriptors (N1, B), (N2, B)."""
+    table = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(1).astype(np.int32)
+    out = np.empty((len(d1), len(d2)), dtype=np.int32)
+    for s in range(0, len(d1), chunk):  # chunks keep the (n, N2, B) XOR small
+        x = np.bitwise_xor(d1[s : s + chunk, None, :], d2[None, :, :])
+        out[s : s + chunk] = table[x].sum(-1)
+    return out
+
+
+def descriptor_distances(d1: np.ndarray, d2: np.ndarray, binary: bool) -> np.ndarray:
+    """(N1, N2) descriptor distances: Hamming for packed binary uint8, L2 for float."""
+    if binary:
+        d1, d2 = np.asarray(d1), np.asarray(d2)
+        if d1.dtype != np.uint8 or d2.dtype != np.uint8:
+            raise ValueError("binary descriptors must be packed uint8")
+        return _hamming_distances(d1, d2)
+    a = np.asarray(d1, dtype=np.float64)
+    b = np.asarray(d2, dtype=np.float64)
+    sq = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
+    return np.sqrt(np.maximum(sq, 0.0))
+
+
+def mutual_nearest_neighbours(d1: np.ndarray, d2: np.ndarray, binary: bool) -> np.ndarray:
+    """(M, 2) index pairs (i, j) where j is i's nearest neighbour and i is j's.
+
+    Ties go to the lower index (argmin), so the result is deterministic. Sorted by i.
+    """
+    if len(d1) == 0 or len(d2) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    dist = descriptor_distances(d1, d2, binary)
+    nn12 = dist.argmin(axis=1)
+    nn21 = dist.argmin(axis=0)
+    i = np.flatnonzero(nn21[nn12] == np.arange(len(d1)))
+    return np.stack([i, nn12[i]], axis=1).astype(np.int64)
+
+
+# -- hybrid-match: one user pair --------------------------------------------------------------
+
+@dataclass
+class MatchConfig:
+    method: str = "ours"  # ours (needs checkpoint), sift, orb, akaze, brisk, lg-*, or LABEL=CHECKPOINT
+    checkpoint: str = ""  # the checkpoint of "ours"
+    max_fisheye: int = 1000  # top fisheye keypoints by score (paper's budget)
+    max_perspective: int = 300  # top perspective keypoints by score
+    estimate: bool = False  # also fit the ray-space homography / rotation with RANSAC
+    estimate_cfg: Any = None  # an estimate.EstimateConfig; None = its defaults
+
+
+def parse_K(text: str) -> np.ndarray:
+    """Perspective intrinsics from "fx,fy,cx,cy" or a JSON file (3x3 list, {"K": 3x3}, or a pinhole camera JSON)."""
+    from ..io import InputError, read_json
+
+    p = Path(text)
+    if p.suffix == ".json" or p.is_file():
+        d = read_json(p)
+        if isinstance(d, dict) and "K" in d:
+            d = d["K"]
+        if isinstance(d, dict) and d.get("model") == "pinhole":
+            d = [[d["fx"], 0, d["cx"]], [0, d["fy"], d["cy"]], [0, 0, 1]]
+        try:
+            K = np.array(d, dtype=np.float64)
+        except (TypeError, ValueError):
+            K = np.zeros(0)
+        if K.shape != (3, 3):
+            raise InputError(f"{p}: expected a 3x3 K, {{\"K\": 3x3}} or a pinhole camera JSON")
+    else:
+        try:
+            fx, fy, cx, cy = (float(v) for v in text.split(","))
+        except ValueError:
+            raise InputError(f"--perspective-K: expected fx,fy,cx,cy or a JSON file, got {text!r}") from None
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and abs(np.linalg.det(K)) > 0):
+        raise InputError(f"--perspective-K: not a valid intrinsics matrix: {K.tolist()}")
+    return K
+
+
+def match_images(fisheye: str | Path, perspective: str | Path, camera_path: str | Path, out_dir: str | Path,
+                 cfg: MatchConfig, K: np.ndarray | None = None) -> dict:
+    """Detect, describe and match one fisheye/perspective pair; write matches.json and matches.png.
+
+    Keypoints: the top ``max_fisheye`` / ``max_perspective`` by score (no shared region
+    is known for a user's pair); matching: mutual nearest neighbours. With
+    ``cfg.estimate`` (needs K) the ray-space homography or rotation is fitted with RANSAC
+    on rays and the figure shows inliers green, outliers red. Returns the JSON written.
+    """
+    from ..geometry.cameras import load_camera
+    from ..io import InputError, read_image, write_json_atomic, write_png_atomic
+    from .estimate import EstimateConfig, estimate_between_cameras
+    from .figures import draw_matches
+    from .methods import build_method, parse_methods
+
+    out_dir = Path(out_dir)
+    camera = load_camera(camera_path)
+    img1 = read_image(fisheye, grayscale=True)
+    img2 = read_image(perspective, grayscale=True)
+    if img1.shape != (camera.height, camera.width):
+        raise InputError(f"{fisheye}: image is {img1.shape[1]}x{img1.shape[0]}, the camera {camera_path} is {camera.width}x{camera.height}")
+    if cfg.estimate and K is None:
+        raise InputError("--estimate needs --perspective-K")
+    specs = parse_methods(cfg.method, cfg.checkpoint or None)
+    if len(specs) != 1:
+        raise InputError(f"--method: give exactly one method, got {cfg.method!r}")
+    method = build_method(specs[0])
+    f1, f2 = method.extract_batch([img1, img2]) if img1.shape == img2.shape else (method.extract(img1), method.extract(img2))
+    n1, n2 = min(len(f1.keypoints), cfg.max_fisheye), min(len(f2.keypoints), cfg.max_perspective)
+    kp1, kp2 = f1.keypoints[:n1], f2.keypoints[:n2]  # Method features are sorted by score
+    m = mutual_nearest_neighbours(f1.descriptors[:n1], f2.descriptors[:n2], method.binary)
+    dist = descriptor_distances(f1.descriptors[:n1], f2.descriptors[:n2], method.binary)[m[:, 0], m[:, 1]] if len(m) else np.zeros(0)
+    x1, x2 = kp1[m[:, 0]].astype(np.float64), kp2[m[:, 1]].astype(np.float64)
+    result = {
+        "fisheye": str(fisheye), "perspective": str(perspective), "camera": camera.to_dict(), "method": method.describe(),
+        "keypoints": [int(n1), int(n2)], "num_matches": int(len(m)),
+        "matches": [[float(a), float(b), float(c), float(d), float(e)] for (a, b), (c, d), e in zip(x1, x2, dist)],
+        "matches_columns": ["x1", "y1", "x2", "y2", "descriptor_distance"],
+    }
+    correct = None
+    if cfg.estimate:
+        est = estimate_between_cameras(x1, x2, camera, K, cfg.estimate_cfg or EstimateConfig())
+        result["K"] = np.asarray(K).tolist()
+        result["estimate"] = est.to_dict()
+        correct = est.inliers
+    write_json_atomic(out_dir / "matches.json", result)
+    write_png_atomic(out_dir / "matches.png", draw_matches(img1, img2, x1, x2, correct, f"{method.name}: {len(m)} matches"))
+    return result

@@ -1,0 +1,293 @@
+"""Feature extractors evaluated side by side: ours (any checkpoint), OpenCV baselines, optional learned ones.
+
+Every method exposes ``extract(image uint8 (H, W)) -> Features`` and ``extract_batch``;
+keypoints are (x, y) float with pixel centres at integers (design.md; OpenCV's
+``KeyPoint.pt`` uses the same convention), sorted by descending score. Descriptors
+are float32 (N, D) (compared with L2) or packed uint8 (N, B) when ``binary`` (compared
+with Hamming). The evaluation applies the same keypoint budget, matcher and metrics to
+all of them; ``max_keypoints`` here is only the extraction cap, set well above the
+budget because the budget is applied after restricting to the shared region.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..io import InputError, sha256_file
+
+
+@dataclass
+class Features:
+    """keypoints (N, 2) float32 (x, y); scores (N,) float32; descriptors (N, D) float32 or (N, B) uint8."""
+
+    keypoints: np.ndarray
+    scores: np.ndarray
+    descriptors: np.ndarray
+
+
+@dataclass
+class MethodConfig:
+    max_keypoints: int = 5000  # extraction cap per image (the 1000/300 budget is applied later)
+    nms_radius: int = 4  # ours: NMS radius in pixels (SuperPoint's default)
+    threshold: float = 0.015  # ours: detection threshold on the heatmap (SuperPoint's default)
+    batch_size: int = 8  # ours: images per forward pass
+    device: str = ""  # ours: torch device; "" = cuda if available else cpu
+
+
+def sort_by_score(kp: np.ndarray, scores: np.ndarray, desc: np.ndarray, cap: int) -> Features:
+    """Features sorted by descending score (stable), at most ``cap`` of them."""
+    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")[: max(cap, 0)]
+    return Features(
+        np.ascontiguousarray(np.asarray(kp, dtype=np.float32).reshape(-1, 2)[order]),
+        np.ascontiguousarray(np.asarray(scores, dtype=np.float32).reshape(-1)[order]),
+        np.ascontiguousarray(desc[order]),
+    )
+
+
+class Method:
+    """Base class. ``name`` labels results; ``binary`` says how descriptors compare."""
+
+    name: str = ""
+    binary: bool = False
+
+    def extract(self, image: np.ndarray) -> Features:
+        raise NotImplementedError
+
+    def extract_batch(self, images: list[np.ndarray]) -> list[Features]:
+        return [self.extract(im) for im in images]
+
+    def describe(self) -> dict:
+        """What identifies this method's output (for cache keys and results.json)."""
+        raise NotImplementedError
+
+    def digest(self) -> str:
+        return hashlib.sha256(json.dumps(self.describe(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _check_image(image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim != 2:
+        raise ValueError(f"expected a grayscale uint8 (H, W) image, got {image.dtype} {image.shape}")
+    return np.ascontiguousarray(image)
+
+
+# -- OpenCV -------------------------------------------------------------------------
+
+OPENCV_METHODS = ("sift", "orb", "akaze", "brisk")
+_CV_FACTORY = {"sift": "SIFT_create", "orb": "ORB_create", "akaze": "AKAZE_create", "brisk": "BRISK_create"}
+_CV_DESC_SIZE = {"sift": 128, "orb": 32, "akaze": 61, "brisk": 64}
+# OpenCV's SIFT doubles the image with a half-pixel-centred bilinear resize (base pixel j
+# is input pixel j/2 - 0.25) but reports base coordinates / 2, so every SIFT keypoint
+# is 0.25 px right of and below the true position (measured: a blob centred on an
+# integer pixel comes back at +0.23 px in x and y; AKAZE gives +0.00). Subtracted here.
+_CV_OFFSET = {"sift": 0.25}
+
+
+def opencv_factory(name: str):
+    """The ``*_create`` function of an OpenCV detector: cv2 first, then cv2.xfeatures2d.
+
+    OpenCV 5 moved AKAZE and BRISK into the contrib module ``cv2.xfeatures2d``.
+    """
+    import cv2
+
+    attr = _CV_FACTORY[name]
+    for mod in (cv2, getattr(cv2, "xfeatures2d", None)):
+        if mod is not None and hasattr(mod, attr):
+            return getattr(mod, attr)
+    raise InputError(
+        f"method {name}: OpenCV {cv2.__version__} has neither cv2.{attr} nor cv2.xfeatures2d.{attr}; "
+        "install opencv-contrib-python-headless (OpenCV 5 keeps AKAZE and BRISK in contrib)"
+    )
+
+
+class OpenCVMethod(Method):
+    """SIFT, ORB, AKAZE or BRISK with OpenCV's default parameters, ranked by response.
+
+    The one change: ORB's ``nfeatures`` (default 500) is raised to the extraction cap,
+    because ORB stops at nfeatures and could otherwise never fill a 1000-point budget.
+    The others have no keypoint limit by default (SIFT nfeatures = 0 = all).
+    """
+
+    def __init__(self, name: str, cfg: MethodConfig | None = None):
+        if name not in OPENCV_METHODS:
+            raise InputError(f"method {name}: not an OpenCV method (known: {', '.join(OPENCV_METHODS)})")
+        self.cfg = cfg or MethodConfig()
+        self.name = name
+        self.binary = name != "sift"
+        factory = opencv_factory(name)
+        self._params = {"nfeatures": self.cfg.max_keypoints} if name == "orb" else {}
+        self._detector = factory(**self._params)
+
+    def extract(self, image: np.ndarray) -> Features:
+        import cv2
+
+        image = _check_image(image)
+        kps, desc = self._detector.detectAndCompute(image, None)
+        n = len(kps)
+        dt = np.float32 if not self.binary else np.uint8
+        if desc is None or n == 0:
+            desc = np.zeros((0, _CV_DESC_SIZE[self.name]), dtype=dt)
+        pts = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2) - np.float32(_CV_OFFSET.get(self.name, 0.0))
+        resp = np.array([k.response for k in kps], dtype=np.float32)
+        return sort_by_score(pts, resp, np.asarray(desc, dtype=dt), self.cfg.max_keypoints)
+
+    def describe(self) -> dict:
+        import cv2
+
+        return {"method": self.name, "opencv": cv2.__version__, "params": self._params, "cap": self.cfg.max_keypoints,
+                "offset_px": _CV_OFFSET.get(self.name, 0.0)}
+
+
+# -- ours -----------------------------------------------------------------------------
+
+
+class HybridPointMethod(Method):
+    """A HybridPoint checkpoint (ours, or the perspective-only ``superpoint`` preset model)."""
+
+    binary = False
+
+    def __init__(self, checkpoint: str | Path, name: str = "ours", cfg: MethodConfig | None = None):
+        from ..models import HybridPoint
+
+        self.cfg = cfg or MethodConfig()
+        self.name = name
+        self.checkpoint = Path(checkpoint)
+        if not self.checkpoint.is_file():
+            raise InputError(f"{checkpoint}: checkpoint not found (method {name})")
+        self._sha = sha256_file(self.checkpoint)
+        device = self.cfg.device or None
+        self.model = HybridPoint.load(self.checkpoint, device=device)
+
+    def extract(self, image: np.ndarray) -> Features:
+        return self.extract_batch([image])[0]
+
+    def extract_batch(self, images: list[np.ndarray]) -> list[Features]:
+        # HybridPoint.extract batches images of equal (padded) size itself
+        res = self.model.extract([_check_image(im) for im in images], max_keypoints=self.cfg.max_keypoints,
+                                 nms_radius=self.cfg.nms_radius, threshold=self.cfg.threshold, batch_size=max(self.cfg.batch_size, 1))
+        return [sort_by_score(_to_numpy(r["keypoints"]), _to_numpy(r["scores"]), _to_numpy(r["descriptors"]).astype(np.float32), self.cfg.max_keypoints) for r in res]
+
+    def describe(self) -> dict:
+        return {
+            "method": "hybridpoint", "checkpoint": str(self.checkpoint), "sha256": self._sha,
+            "max_keypoints": self.cfg.max_keypoints, "nms_radius": self.cfg.nms_radius, "threshold": self.cfg.threshold,
+        }
+
+
+def _to_numpy(x) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+# -- optional learned baselines (a user's own install; nothing is installed here) ---------
+
+LIGHTGLUE_METHODS = {"lg-superpoint": "SuperPoint", "lg-disk": "DISK", "lg-aliked": "ALIKED"}
+
+
+class LightGlueExtractor(Method):
+    """SuperPoint / DISK / ALIKED from the ``lightglue`` package, if the user installed it.
+
+    The package fetches its weights on first use (torch hub cache); without them, or
+    without the package, construction fails with an InputError that says so.
+    Keypoints of these extractors are pixel coordinates with centres at integers.
+    """
+
+    binary = False
+
+    def __init__(self, name: str, cfg: MethodConfig | None = None):
+        self.cfg = cfg or MethodConfig()
+        self.name = name
+        if importlib.util.find_spec("lightglue") is None:
+            raise InputError(f"method {name}: the optional package 'lightglue' is not installed (pip install it yourself to use {name})")
+        import lightglue
+
+        cls = getattr(lightglue, LIGHTGLUE_METHODS[name])
+        try:
+            self.model = cls(max_num_keypoints=self.cfg.max_keypoints).eval()
+        except Exception as e:  # weights missing and no network, mostly
+            raise InputError(f"method {name}: lightglue could not load its weights ({type(e).__name__}: {e})") from None
+        import torch
+
+        self.device = torch.device(self.cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.model.to(self.device)
+
+    def extract(self, image: np.ndarray) -> Features:
+        import torch
+
+        image = _check_image(image)
+        t = torch.from_numpy(image).float().div(255.0)[None].to(self.device)
+        if LIGHTGLUE_METHODS[self.name] != "SuperPoint":
+            t = t.expand(3, -1, -1)  # DISK and ALIKED take RGB
+        with torch.inference_mode():
+            f = self.model.extract(t, resize=None)  # native resolution (lightglue resizes to 1024 by default)
+        return sort_by_score(_to_numpy(f["keypoints"][0]), _to_numpy(f["keypoint_scores"][0]), _to_numpy(f["descriptors"][0]).astype(np.float32), self.cfg.max_keypoints)
+
+    def describe(self) -> dict:
+        import lightglue
+
+        return {"method": self.name, "lightglue": getattr(lightglue, "__version__", "unknown"), "cap": self.cfg.max_keypoints}
+
+
+# -- method specs ------------------------------------------------------------------------
+
+
+@dataclass
+class MethodSpec:
+    """One entry of ``--methods``: a label, a kind (ours / opencv / lightglue), a checkpoint."""
+
+    label: str
+    kind: str
+    checkpoint: str | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def parse_methods(text: str, checkpoint: str | None = None) -> list[MethodSpec]:
+    """Parse ``ours,sift,orb`` or ``ours=a.pt,superpoint-persp=b.pt,sift``.
+
+    ``ours`` alone uses ``checkpoint`` (``--checkpoint``); ``LABEL=PATH`` is a
+    HybridPoint checkpoint under that label. Labels must be unique.
+    """
+    specs: list[MethodSpec] = []
+    for tok in (t.strip() for t in text.split(",")):
+        if not tok:
+            continue
+        if "=" in tok:
+            label, path = (s.strip() for s in tok.split("=", 1))
+            if not label or not path:
+                raise InputError(f"--methods: bad entry {tok!r} (expected LABEL=CHECKPOINT)")
+            specs.append(MethodSpec(label, "ours", path))
+        elif tok == "ours":
+            if not checkpoint:
+                raise InputError("--methods: 'ours' needs --checkpoint (or write ours=PATH)")
+            specs.append(MethodSpec("ours", "ours", str(checkpoint)))
+        elif tok in OPENCV_METHODS:
+            specs.append(MethodSpec(tok, "opencv"))
+        elif tok in LIGHTGLUE_METHODS:
+            specs.append(MethodSpec(tok, "lightglue"))
+        else:
+            known = ", ".join(("ours", "LABEL=CHECKPOINT", *OPENCV_METHODS, *LIGHTGLUE_METHODS))
+            raise InputError(f"--methods: unknown method {tok!r} (known: {known})")
+    if not specs:
+        raise InputError("--methods: no method given")
+    labels = [s.label for s in specs]
+    dup = sorted({x for x in labels if labels.count(x) > 1})
+    if dup:
+        raise InputError(f"--methods: duplicate labels {dup}")
+    return specs
+
+
+def build_method(spec: MethodSpec, cfg: MethodConfig | None = None) -> Method:
+    if spec.kind == "ours":
+        return HybridPointMethod(spec.checkpoint, name=spec.label, cfg=cfg)
+    if spec.kind == "opencv":
+        return OpenCVMethod(spec.label, cfg)
+    if spec.kind == "lightglue":
+        return LightGlueExtractor(spec.label, cfg)
+    raise InputError(f"method {spec.label}: unknown kind {spec.kind!r}")

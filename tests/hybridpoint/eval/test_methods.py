@@ -1,0 +1,106 @@
+"""OpenCV baselines, method specs and the optional learned-baseline loaders."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+import types
+
+import cv2
+import numpy as np
+import pytest
+
+from hybridpoint.eval import methods
+from hybridpoint.io import InputError
+
+
+def textured(seed=0, size=160):
+    rng = np.random.default_rng(seed)
+    img = np.full((size, size), 90, np.uint8)
+    for _ in range(25):
+        x, y = rng.integers(5, size - 25, 2)
+        w, h = rng.integers(8, 20, 2)
+        cv2.rectangle(img, (int(x), int(y)), (int(x + w), int(y + h)), int(rng.integers(0, 256)), -1)
+    for _ in range(15):
+        c = tuple(int(v) for v in rng.integers(10, size - 10, 2))
+        cv2.circle(img, c, int(rng.integers(3, 9)), int(rng.integers(0, 256)), -1)
+    return cv2.GaussianBlur(img, (0, 0), 1.0)
+
+
+@pytest.mark.parametrize("name,binary,dim", [("sift", False, 128), ("orb", True, 32), ("akaze", True, 61), ("brisk", True, 64)])
+def test_opencv_methods_sane(name, binary, dim):
+    m = methods.OpenCVMethod(name, methods.MethodConfig(max_keypoints=5000))
+    img = textured()
+    f = m.extract(img)
+    assert m.binary is binary and m.name == name
+    n = len(f.keypoints)
+    assert n > 20, n
+    assert f.keypoints.shape == (n, 2) and f.keypoints.dtype == np.float32
+    assert f.scores.shape == (n,) and np.all(np.diff(f.scores) <= 0)  # ranked by response
+    assert f.descriptors.shape == (n, dim) and f.descriptors.dtype == (np.uint8 if binary else np.float32)
+    assert np.all(f.keypoints >= -0.5) and np.all(f.keypoints <= 159.5)
+    # same keypoints as calling OpenCV directly, in response order
+    kps, _ = methods.opencv_factory(name)(**({"nfeatures": 5000} if name == "orb" else {})).detectAndCompute(img, None)
+    off = 0.25 if name == "sift" else 0.0
+    ref = np.array(sorted((-k.response, k.pt[0] - off, k.pt[1] - off) for k in kps))
+    got = np.array(sorted((-s, x, y) for (x, y), s in zip(f.keypoints.astype(float), f.scores.astype(float))))
+    np.testing.assert_allclose(got, ref, atol=1e-3)
+    # a blank image gives empty, well-shaped arrays
+    e = m.extract(np.zeros((64, 64), np.uint8))
+    assert e.keypoints.shape == (0, 2) and e.descriptors.shape == (0, dim)
+
+
+def test_orb_budget_raised_and_cap():
+    m = methods.OpenCVMethod("orb", methods.MethodConfig(max_keypoints=1500))
+    assert m._detector.getMaxFeatures() == 1500  # OpenCV's default of 500 could never fill 1000
+    small = methods.OpenCVMethod("sift", methods.MethodConfig(max_keypoints=7))
+    f = small.extract(textured())
+    full = methods.OpenCVMethod("sift").extract(textured())
+    assert len(f.keypoints) == 7
+    np.testing.assert_array_equal(f.scores, full.scores[:7])
+
+
+@pytest.mark.parametrize("name", ["sift", "akaze"])
+@pytest.mark.parametrize("centre,sigma", [((57, 83), 4.0), ((100, 61), 2.5), ((80, 120), 8.0)])
+def test_keypoint_convention_pixel_centre_at_integer(name, centre, sigma):
+    """A symmetric blob centred on pixel (cx, cy) is found at (cx, cy): design.md's convention.
+
+    Raw OpenCV SIFT puts it at +0.23 px (its upsampling offset), which the method removes.
+    """
+    yy, xx = np.mgrid[0:160, 0:160].astype(float)
+    img = (40 + 200 * np.exp(-((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / (2 * sigma**2))).astype(np.uint8)
+    f = methods.OpenCVMethod(name).extract(img)
+    d = np.linalg.norm(f.keypoints - np.array(centre, float), axis=1)
+    assert d.min() < 0.08, f.keypoints[:5]
+
+
+def test_factory_error_names_package(monkeypatch):
+    fake = types.SimpleNamespace(__version__="9.9.9")
+    monkeypatch.setitem(sys.modules, "cv2", fake)
+    with pytest.raises(InputError, match="opencv-contrib-python-headless"):
+        methods.opencv_factory("akaze")
+    fake.xfeatures2d = types.SimpleNamespace(AKAZE_create=lambda: "contrib")
+    assert methods.opencv_factory("akaze")() == "contrib"
+    fake.AKAZE_create = lambda: "main"
+    assert methods.opencv_factory("akaze")() == "main"  # cv2 first
+
+
+def test_parse_methods():
+    specs = methods.parse_methods("ours, sift,orb,superpoint-persp=sp.pt", checkpoint="a.pt")
+    assert [(s.label, s.kind, s.checkpoint) for s in specs] == [
+        ("ours", "ours", "a.pt"), ("sift", "opencv", None), ("orb", "opencv", None), ("superpoint-persp", "ours", "sp.pt")]
+    assert methods.parse_methods("ours=x.pt")[0].checkpoint == "x.pt"
+    for bad, msg in [("ours", "needs --checkpoint"), ("surf", "unknown method"), ("sift,sift", "duplicate"), ("", "no method"), ("=x", "bad entry")]:
+        with pytest.raises(InputError, match=msg):
+            methods.parse_methods(bad)
+
+
+def test_missing_checkpoint_is_input_error(tmp_path):
+    with pytest.raises(InputError, match="checkpoint not found"):
+        methods.build_method(methods.MethodSpec("ours", "ours", str(tmp_path / "nope.pt")))
+
+
+@pytest.mark.skipif(importlib.util.find_spec("lightglue") is not None, reason="lightglue is installed here")
+def test_lightglue_missing_message():
+    with pytest.raises(InputError, match="'lightglue' is not installed"):
+        methods.build_method(methods.parse_methods("lg-superpoint")[0])
