@@ -1,0 +1,173 @@
+"""`hybrid-train`: train the model, label shards by Homographic Adaptation, print model sizes.
+
+Only parses arguments and calls ``hybridpoint.train.train``,
+``hybridpoint.adaptation.label_set`` and ``hybridpoint.models.info``. ``hybrid-train
+--shards ...`` (no subcommand) means ``hybrid-train train --shards ...``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import click
+
+from .common import LazyGroup, run_cli
+
+CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
+
+
+class TrainGroup(LazyGroup):
+    """A group whose default subcommand is ``train``: options first means ``train``."""
+
+    def parse_args(self, ctx, args):
+        if args and args[0] not in self.list_commands(ctx) and args[0] not in ("-h", "--help"):
+            args = ["train", *args]
+        return super().parse_args(ctx, args)
+
+
+@click.group(cls=TrainGroup, context_settings=CONTEXT)
+def cli():
+    """Train hybrid interest points (paper 3.3): detector stage, Homographic Adaptation, joint stage.
+
+    \b
+    Example (the paper's recipe, small scale; see configs/ and pipelines/):
+      hybrid-train --shards runs/shapes --stage detector --config configs/demo-detector.toml --out runs/det0
+      hybrid-train label runs/images --checkpoint runs/det0/checkpoint.pt --name round1
+      hybrid-train --shards runs/images --labels runs/images/labels/round1 --init runs/det0/checkpoint.pt \\
+          --config configs/demo-detector.toml --out runs/det1
+      hybrid-train --shards runs/hybrid --labels runs/hybrid/labels/round2 --stage joint \\
+          --init runs/det2/checkpoint.pt --config configs/demo-joint.toml --out runs/joint
+      torchrun --nproc_per_node 4 -m hybridpoint.train --shards runs/hybrid ... --out runs/joint
+    """
+
+
+def _overrides(**opts) -> dict:
+    """CLI options -> a nested override dict (only the options given)."""
+    o: dict = {}
+    data = {}
+    for key in ("stage", "model", "init", "steps", "seed", "device"):
+        if opts.get(key) is not None:
+            o[key] = opts[key]
+    if opts.get("shards"):
+        data["shards"] = [str(p) for p in opts["shards"]]
+    if opts.get("labels"):
+        data["labels"] = [str(p) for p in opts["labels"]]
+    for key in ("batch_size", "workers"):
+        if opts.get(key) is not None:
+            data[key] = opts[key]
+    if data:
+        o["data"] = data
+    return o
+
+
+@cli.command("train", context_settings=CONTEXT)
+@click.option("--shards", multiple=True, type=click.Path(path_type=Path), help="Shard set folder (repeat for several sets).")
+@click.option("--labels", multiple=True, help="Label folder per --shards set, in the same order ('' for a shapes set).")
+@click.option("--stage", type=click.Choice(["detector", "joint"]), help="Training stage (default: the config's, detector).")
+@click.option("--config", "config_path", type=click.Path(path_type=Path), help="TOML (or JSON) config merged over the defaults.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Run folder: checkpoint.pt, config.json, metrics.jsonl.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint (its config.json is the base).")
+@click.option("--init", help="Start from the weights of this checkpoint.")
+@click.option("--model", help="Model preset: paper, small, tiny, superpoint.")
+@click.option("--steps", type=int, help="Total optimiser steps.")
+@click.option("--batch-size", type=int, help="Samples per step and process.")
+@click.option("--workers", type=int, help="DataLoader workers per process.")
+@click.option("--seed", type=int, help="Seed of every random draw.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to train.")
+@click.option("--stop-at", type=int, help="Stop after this step (a job's time slice); continue later with --resume.")
+def train_cmd(config_path, out, resume, stop_at, **opts):
+    """Train on shard sets (one process, or torchrun for DDP over CPUs/GPUs).
+
+    Config precedence: defaults < --config < options; with --resume, the run's saved
+    config.json replaces the defaults. Unknown config keys are an error.
+
+    \b
+    Examples:
+      hybrid-train --shards runs/shapes --stage detector --model tiny --steps 2000 --out runs/det0
+      hybrid-train --shards runs/hybrid --labels runs/hybrid/labels/round2 --stage joint \\
+          --config configs/paper-joint.toml --out runs/joint
+      hybrid-train --out runs/joint --resume
+      torchrun --nproc_per_node 2 -m hybridpoint.train --shards runs/shapes --out runs/ddp
+    """
+    from ..config import from_file, merge
+    from ..io import read_json
+    from ..train import NonFiniteLoss, TrainConfig, train
+
+    cfg = TrainConfig()
+    if resume and (out / "config.json").exists():
+        cfg = merge(cfg, read_json(out / "config.json"), str(out / "config.json"))
+    if config_path is not None:
+        cfg = from_file(cfg, config_path)
+    cfg = merge(cfg, _overrides(**opts), "command line")
+    try:
+        path = train(cfg, out, resume=resume, stop_at=stop_at)
+    except NonFiniteLoss as e:
+        click.echo(f"hybrid-train: error: {e}", err=True)
+        sys.exit(3)
+    finally:
+        import torch.distributed as dist
+
+        if dist.is_available() and dist.is_initialized():
+            dist.destroy_process_group()
+    if int(os.environ.get("RANK", "0")) == 0:
+        click.echo(str(path))
+
+
+@cli.command("label", context_settings=CONTEXT)
+@click.argument("set_dir", type=click.Path(path_type=Path))
+@click.option("--checkpoint", required=True, type=click.Path(path_type=Path), help="Detector checkpoint.")
+@click.option("--name", default="adapted", show_default=True, help="Labels go to SET_DIR/labels/NAME.")
+@click.option("--out", type=click.Path(path_type=Path), help="Label folder (overrides --name).")
+@click.option("--config", "config_path", type=click.Path(path_type=Path), help="TOML/JSON AdaptationConfig overrides.")
+@click.option("--num-homographies", type=int, help="Warps per image (paper: 100).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where the detector runs.")
+@click.option("--seed", type=int, help="Seed of the homography draws.")
+def label_cmd(set_dir, checkpoint, name, out, config_path, num_homographies, device, seed):
+    """Pseudo-label an images or hybrid set by Homographic Adaptation (one file per shard; resumable).
+
+    \b
+    Example:
+      hybrid-train label runs/images --checkpoint runs/det0/checkpoint.pt --name round1
+      hybrid-train label runs/hybrid --checkpoint runs/det1/checkpoint.pt --num-homographies 100 --name round2
+    """
+    from ..adaptation import AdaptationConfig, label_set
+    from ..config import from_file, merge
+
+    cfg = AdaptationConfig()
+    if config_path is not None:
+        cfg = from_file(cfg, config_path)
+    o = {k: v for k, v in (("num_homographies", num_homographies), ("device", device), ("seed", seed)) if v is not None}
+    cfg = merge(cfg, o, "command line")
+    click.echo(str(label_set(checkpoint, set_dir, out or Path(set_dir) / "labels" / name, cfg)))
+
+
+@cli.command("model-info", context_settings=CONTEXT)
+@click.option("--preset", "presets", multiple=True, help="Preset(s) to describe (default: all).")
+@click.option("--size", type=int, default=320, show_default=True, help="Square image size for the FLOP count.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of text.")
+def model_info_cmd(presets, size, as_json):
+    """Parameter counts and FLOPs per image of the model presets.
+
+    \b
+    Example:
+      hybrid-train model-info --preset paper --size 320
+    """
+    from ..models.info import format_summary, model_summary
+    from ..models.presets import PRESETS
+
+    summaries = [model_summary(p, size) for p in (presets or PRESETS)]
+    if as_json:
+        click.echo(json.dumps(summaries, indent=2))
+    else:
+        click.echo("\n".join(format_summary(s) for s in summaries))
+
+
+def main(argv=None):
+    run_cli(cli, "hybrid-train", argv)
+
+
+if __name__ == "__main__":
+    main()
