@@ -1,0 +1,112 @@
+"""The demo recipe: real cube maps -> fisheye -> hybrid shards -> trained model -> evaluation.
+
+Runs the paper's whole procedure at CPU scale on the cube maps shipped in data/cubemaps:
+
+1. ``cubemap2fisheye``: each cube map becomes fisheye images (equidistant, 185 deg)
+   seen from random virtual-camera orientations; train and test use different
+   locations.
+2. ``sample-perspectives --k 5``: K = 5 perspective views per fisheye image with their
+   hybrid homographies, as `hybrid` shard sets (320x320 grayscale, as the paper).
+3. ``synthetic-shapes``: the detector pre-training set.
+4. ``hybrid-train`` detector stage on shapes (MagicPoint), then rounds of Homographic
+   Adaptation (``hybrid-train label``) and detector training on the pseudo-labels, then
+   the joint stage (L_det + gamma L_des) on the labelled hybrid set.
+5. ``hybrid-eval``: ours against SIFT, ORB, AKAZE and BRISK on the held-out set.
+6. ``hybrid-datagen inspect``: contact sheets to check the geometry by eye.
+
+Everything lands in --out; an interrupted run resumes where it stopped.
+
+    python -m pipelines.demo --out runs/demo
+    python -m pipelines.demo --out runs/proof --cubemaps ../shared/data/cubemaps \\
+        --train hall,konzerthaus,nightlights,park --test brightday,crossroads,park2,pillars,streetlamp \\
+        --scale 4
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import click
+
+from . import steps
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--out", type=click.Path(path_type=Path), default=Path("runs/demo"), show_default=True, help="Output folder.")
+@click.option("--cubemaps", type=click.Path(path_type=Path), default=REPO / "data" / "cubemaps", show_default=True,
+              help="Cube-map tree (one folder of F,R,B,L,U,D faces per location).")
+@click.option("--train", "train_locs", default="hall,konzerthaus,park", show_default=True, help="Training locations.")
+@click.option("--test", "test_locs", default="nightlights", show_default=True, help="Held-out test locations.")
+@click.option("--scale", type=int, default=1, show_default=True,
+              help="Multiplies data and training steps (1: about 15 minutes on 2 CPU cores).")
+@click.option("--rounds", type=int, default=1, show_default=True, help="Homographic Adaptation rounds (paper: 2).")
+@click.option("--model", default="tiny", show_default=True, help="Model preset (tiny trains on a CPU; paper on GPUs).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--workers", type=int, default=2, show_default=True, help="Processes for data generation and loading.")
+def main(out: Path, cubemaps: Path, train_locs: str, test_locs: str, scale: int, rounds: int, model: str,
+         device: str, workers: int) -> None:
+    """Run the demo pipeline (see the module docstring); --help lists the knobs.
+
+    \b
+    Example:
+      python -m pipelines.demo --out runs/demo            # what `make demo` runs
+      python -m pipelines.demo --out runs/big --scale 4 --rounds 2
+    """
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "commands.jsonl"
+    w = ["--workers", workers]
+    train_names, test_names = train_locs.split(","), test_locs.split(",")
+    if set(train_names) & set(test_names):
+        raise click.UsageError("--train and --test share locations")
+
+    # 1-2: fisheye images and hybrid shard sets; train and test from different locations.
+    fisheye = {}
+    for split, names, rotations in (("train", train_names, 16 * scale), ("test", test_names, 8)):
+        cubes = steps.link_locations(cubemaps, names, out / "cubemaps" / split)
+        fisheye[split] = steps.cubemap2fisheye(
+            cubes, out / f"fisheye-{split}", "--model", "equidistant", "--fov", 185, "--size", 640,
+            "--rotations", rotations, "--max-tilt", 30, "--seed", 0 if split == "train" else 1, *w, log=log)
+    hybrid_train = steps.shard_set("sample-perspectives", fisheye["train"], out / "hybrid-train",
+                                   "--k", 5, "--size", 320, "--seed", 0, *w, log=log)
+    hybrid_test = steps.shard_set("sample-perspectives", fisheye["test"], out / "hybrid-test",
+                                  "--k", 5, "--size", 320, "--seed", 1, *w, log=log)
+    shapes = steps.shard_set("synthetic-shapes", None, out / "shapes", "--count", 2400 * scale, "--size", 160,
+                             "--seed", 0, *w, log=log)
+
+    # 3-4: MagicPoint on shapes, Homographic Adaptation rounds, joint training.
+    cfg = REPO / "configs"
+    common = ["--model", model, "--device", device, "--workers", workers]
+    ckpt = steps.train(out / "det0", "--shards", shapes, "--config", cfg / "demo-detector.toml",
+                       "--steps", 300 * scale, *common, log=log)
+    labels = None
+    for r in range(1, rounds + 1):
+        labels = steps.label(hybrid_train, ckpt, f"round{r}", "--config", cfg / "demo-adaptation.toml",
+                             "--device", device, log=log)
+        if r < rounds:
+            ckpt = steps.train(out / f"det{r}", "--shards", hybrid_train, "--labels", labels, "--init", ckpt,
+                               "--config", cfg / "demo-detector.toml", "--steps", 150 * scale, *common, log=log)
+    ckpt = steps.train(out / "joint", "--shards", hybrid_train, "--labels", labels, "--init", ckpt,
+                       "--config", cfg / "demo-joint.toml", "--steps", 200 * scale, *common, log=log)
+
+    # 5-6: evaluation against the OpenCV baselines, contact sheets.
+    ev = steps.evaluate(hybrid_test, out / "eval", "ours,sift,orb,akaze,brisk", "--checkpoint", ckpt,
+                        "--device", device, log=log)
+    for s in (hybrid_train, shapes):
+        sheet = out / f"{s.name}-sheet.png"
+        if not steps.done(sheet, "contact sheet"):
+            steps.run("hybrid-datagen", "inspect", s, "--out", sheet, log=log)
+
+    summary = {"checkpoint": str(ckpt), "results": str(ev / "results.json"), "report": str(ev / "report.md"),
+               "seconds": round(time.perf_counter() - t0, 1)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"\nDone in {summary['seconds']} s. Report: {ev / 'report.md'}")
+    print((ev / "report.md").read_text(encoding="utf-8").split("\n\n")[0] if (ev / "report.md").exists() else "")
+
+
+if __name__ == "__main__":
+    main()
