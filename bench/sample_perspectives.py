@@ -4,17 +4,28 @@ Measured in one run, on one input fisheye folder (made here from the shared cube
 or from smooth noise when they are absent):
 
 1. decode: cv2.imread (grayscale) of every input PNG: the baseline generation is bounded by;
-2. the per-sample function alone (decode, resize, K views), then generation: ``make_hybrid_set`` (K views per fisheye image, rejection sampling,
-   one remap per view, HDF5 shards with deflate) with workers = 1 and 2, in fisheye
-   samples per second and as the ratio of its time to the decode time (goal <= 2 per worker);
+2. the per-sample function alone (decode, resize, K views), shard writing alone, then
+   generation: ``make_hybrid_set`` (K views per fisheye image, rejection sampling, one
+   remap per view, HDF5 shards with deflate) with workers = 1 and 2, in fisheye samples
+   per second and as the ratio of its time to the decode time (goal <= 2 per worker);
 3. reader: ``HybridDataset`` samples per second (reading and decompressing every array),
    against what the tiny training config consumes: a forward + backward pass of the
-   ``tiny`` model over a batch of fisheye + K views (measured here on --device), or the
-   samples/s given with --consumption (e.g. measured on the training GPU). Goal >= 20x.
+   ``tiny`` model over a batch of fisheye + K views at --size (measured here on
+   --device), or the samples/s given with --consumption (e.g. measured on the training
+   GPU). Goal >= 20x.
+
+The machine may be shared: the measurements run in --rounds interleaved rounds (decode,
+sampler, writer, workers = 1, workers = 2, a bare pool start-up in each), every ratio is taken within its
+round and the medians are printed, with the load average before and after. Besides wall
+time, CPU time is given (this process and its reaped pool workers, all threads): the
+CPU-time ratio does not depend on how busy the other cores are. OpenCV runs one thread
+(cv2.setNumThreads(1)), so workers = 1 uses one core like the decode baseline. On a
+machine whose cores are already busy (load average >= its CPU count) workers = 2 cannot
+run faster than workers = 1: compare its CPU ratio (less the pool start-up) instead.
 
 \b
 Example:
-    OMP_NUM_THREADS=1 python bench/sample_perspectives.py --images 32 --input-size 640 --k 5 --size 320
+    OMP_NUM_THREADS=1 python bench/sample_perspectives.py --images 32 --input-size 640 --k 5 --size 320 --rounds 5
 """
 
 from __future__ import annotations
@@ -22,7 +33,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -62,36 +75,64 @@ def make_input(folder: Path, n: int, size: int) -> None:
     (folder / "manifest.jsonl").write_text("\n".join(lines) + "\n")
 
 
-def time_decode(folder: Path, reps: int) -> float:
-    files = sorted(folder.glob("*.png"))
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        for f in files:
-            cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
-        best = min(best, time.perf_counter() - t)
-    return best
+def _cpu() -> float:
+    """CPU seconds of this process (all threads) and of its reaped children (pool workers)."""
+    me, ch = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + ch.ru_utime + ch.ru_stime
 
 
-def time_sampler(folder: Path, cfg: PerspectivesConfig) -> float:
-    """The per-sample function alone (decode + K views), without writing shards."""
+def timed(fn) -> tuple[float, float]:
+    """(wall s, CPU s) of fn()."""
+    c, t = _cpu(), time.perf_counter()
+    fn()
+    return time.perf_counter() - t, _cpu() - c
+
+
+def decode_all(folder: Path) -> None:
+    for f in sorted(folder.glob("*.png")):
+        cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+
+
+def sampler_for(folder: Path, cfg: PerspectivesConfig):
     from datagen.perspectives import HybridSampler, read_fisheye_folder
 
     cam, entries = read_fisheye_folder(folder)
     sampler = HybridSampler(str(folder), tuple(entries), cam.to_json(), cfg)
     sampler(0)  # warm caches (valid masks)
-    t = time.perf_counter()
-    for i in range(len(entries)):
-        sampler(i)
-    return time.perf_counter() - t
+    return sampler, len(entries)
 
 
-def time_generate(folder: Path, out: Path, cfg: PerspectivesConfig, sps: int, workers: int) -> float:
+def write_all(samples: list[dict], out: Path, sps: int) -> None:
+    """write_shard alone (stacking + HDF5 + deflate + sha256) on samples made beforehand."""
+    from hybridpoint.shards import stack_samples, write_shard
+
+    out.mkdir(exist_ok=True)
+    for i in range(0, len(samples), sps):
+        write_shard(out / f"shard-{i // sps:05d}.h5", "hybrid", stack_samples("hybrid", samples[i:i + sps]), {"bench": 1})
+
+
+def generate(folder: Path, out: Path, cfg: PerspectivesConfig, sps: int, workers: int) -> None:
     if out.exists():
         shutil.rmtree(out)
-    t = time.perf_counter()
     make_hybrid_set(folder, out, cfg, samples_per_shard=sps, workers=workers)
-    return time.perf_counter() - t
+
+
+def _warm(_) -> int:
+    """What a generate_set worker imports before its first sample (spawn start method)."""
+    import h5py  # noqa: F401
+
+    import datagen.perspectives  # noqa: F401
+    import hybridpoint.shards  # noqa: F401
+
+    return os.getpid()
+
+
+def pool_startup(workers: int) -> None:
+    """Start a spawn pool of ``workers``, import the generator in each, shut it down."""
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(workers) as pool:
+        pool.map(_warm, range(workers), chunksize=1)
 
 
 def time_reader(set_dir: Path, passes: int) -> tuple[float, int]:
@@ -128,14 +169,16 @@ def consumption(k: int, size: int, batch: int, device: str, reps: int) -> float:
         opt.step()
 
     step()
-    if dev.type == "cuda":
-        torch.cuda.synchronize()
-    t = time.perf_counter()
+    times = []
     for _ in range(reps):
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        t = time.perf_counter()
         step()
-    if dev.type == "cuda":
-        torch.cuda.synchronize()
-    return batch * reps / (time.perf_counter() - t)
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t)
+    return batch / statistics.median(times)
 
 
 def main():
@@ -145,33 +188,68 @@ def main():
     ap.add_argument("--k", type=int, default=5)
     ap.add_argument("--size", type=int, default=320, help="stored fisheye and view size")
     ap.add_argument("--samples-per-shard", type=int, default=8)
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved measurement rounds (medians printed)")
     ap.add_argument("--reader-passes", type=int, default=2)
     ap.add_argument("--consumption", type=float, default=None, help="samples/s the training consumes (skip measuring)")
-    ap.add_argument("--batch", type=int, default=2, help="batch of the consumption measurement (paper: 16)")
+    ap.add_argument("--batch", type=int, default=1, help="samples (fisheye + K views) per training step measured")
     ap.add_argument("--device", default="auto")
-    ap.add_argument("--steps", type=int, default=3, help="training steps timed")
+    ap.add_argument("--steps", type=int, default=5, help="training steps timed (median)")
     args = ap.parse_args()
+    cv2.setNumThreads(1)
+    n = args.images
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         (tmp / "fe").mkdir()
-        make_input(tmp / "fe", args.images, args.input_size)
+        make_input(tmp / "fe", n, args.input_size)
         cfg = PerspectivesConfig(k=args.k, size=(args.size, args.size), homography=HomographyConfig(size=(args.size, args.size)))
-        t_dec = time_decode(tmp / "fe", 3)
-        print(f"input: {args.images} fisheye PNGs {args.input_size}x{args.input_size}; K = {args.k}; stored {args.size}x{args.size}")
-        print(f"decode PNGs alone        : {args.images / t_dec:8.1f} images/s")
-        t_s = time_sampler(tmp / "fe", cfg)
-        print(f"sample function alone    : {args.images / t_s:8.1f} samples/s (decode + resize + K views, no shards)"
-              f"   time / decode time = {t_s / t_dec:5.2f}")
+        sampler, _ = sampler_for(tmp / "fe", cfg)
+        samples = [sampler(i) for i in range(n)]
+        load0 = os.getloadavg()
+        print(f"input: {n} fisheye PNGs {args.input_size}x{args.input_size}; K = {args.k}; stored {args.size}x{args.size}; "
+              f"{os.cpu_count()} CPUs, load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
+        stages = {
+            "decode": lambda: decode_all(tmp / "fe"),
+            "sampler": lambda: [sampler(i) for i in range(n)],
+            "writer": lambda: write_all(samples, tmp / "w", args.samples_per_shard),
+            "workers1": lambda: generate(tmp / "fe", tmp / "set1", cfg, args.samples_per_shard, 1),
+            "workers2": lambda: generate(tmp / "fe", tmp / "set2", cfg, args.samples_per_shard, 2),
+            "startup2": lambda: pool_startup(2),
+        }
+        wall = {k: [] for k in stages}
+        cpu = {k: [] for k in stages}
+        for _ in range(args.rounds):
+            for k, fn in stages.items():
+                w, c = timed(fn)
+                wall[k].append(w)
+                cpu[k].append(c)
+        med = statistics.median
+
+        def ratio(k, of):
+            return med([a / b for a, b in zip(of[k], of["decode"])])
+
+        print(f"decode PNGs alone        : {n / med(wall['decode']):8.1f} images/s  ({1e3 * med(wall['decode']) / n:.2f} ms/image, "
+              f"CPU {1e3 * med(cpu['decode']) / n:.2f} ms)")
+        for k, label in (("sampler", "sample function alone    "), ("writer", "write shards alone       ")):
+            print(f"{label}: {n / med(wall[k]):8.1f} samples/s ({1e3 * med(wall[k]) / n:.2f} ms/sample)   "
+                  f"time / decode time = {ratio(k, wall):5.2f}  (CPU {ratio(k, cpu):5.2f})")
         for w in (1, 2):
-            t = time_generate(tmp / "fe", tmp / f"set{w}", cfg, args.samples_per_shard, w)
-            print(f"generate, workers = {w}    : {args.images / t:8.1f} samples/s (K = {args.k})   "
-                  f"time / decode time = {t / t_dec:5.2f}  (per worker: {t * w / t_dec:5.2f}; goal <= 2)")
-        t_read, n = time_reader(tmp / "set1", args.reader_passes)
-        rate = n / t_read
+            k = f"workers{w}"
+            print(f"generate, workers = {w}    : {n / med(wall[k]):8.1f} samples/s (K = {args.k})   "
+                  f"time / decode time = {ratio(k, wall):5.2f}  (per worker: {w * ratio(k, wall):5.2f}; "
+                  f"CPU {ratio(k, cpu):5.2f}; goal <= 2)")
+        st = med(wall["startup2"])
+        net = med([(a - b) / d for a, b, d in zip(wall["workers2"], wall["startup2"], wall["decode"])])
+        net_cpu = med([(a - b) / d for a, b, d in zip(cpu["workers2"], cpu["startup2"], cpu["decode"])])
+        print(f"  workers = 2 less the pool start-up ({st:.2f} s, spawn + imports, measured alone): "
+              f"time / decode time = {net:5.2f}  (per worker: {2 * net:5.2f}; CPU {net_cpu:5.2f})")
+        load1 = os.getloadavg()
+        print(f"(medians of {args.rounds} interleaved rounds; load average now {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f})")
+        t_read, nr = time_reader(tmp / "set1", args.reader_passes)
+        rate = nr / t_read
         if args.consumption is None:
             used = consumption(args.k, args.size, args.batch, args.device, args.steps)
-            how = f"tiny model fwd+bwd, batch {args.batch}, device {args.device}"
+            how = f"tiny model fwd+bwd, batch {args.batch} x (1 + {args.k}) images {args.size}x{args.size}, device {args.device}, median of {args.steps} steps"
         else:
             used, how = args.consumption, "given with --consumption"
         print(f"reader (HybridDataset)   : {rate:8.1f} samples/s")

@@ -214,24 +214,27 @@ class HybridSampler:
         cam = src_cam.resized(w, h)
         stored = resize_area(src, (w, h))
         rng = np.random.default_rng([cfg.seed, index])
-        Ks, Hs, params, views = [], [], [], []
-        for _ in range(cfg.k):
+        Ks, Hs, params = [], [], []
+        vw, vh = cfg.homography.size
+        views = np.empty((cfg.k, vh, vw) + stored.shape[2:], np.uint8)
+        # the same rays in the full-resolution image: resizing maps x -> (x + 0.5) s - 0.5
+        sx, sy = src_cam.width / w, src_cam.height / h
+        to_source = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5]])
+        for i in range(cfg.k):
             K, H, p, x1 = sample_view_table(rng, cam, cfg.homography)
             if cfg.render_from == "source":
-                # the same rays in the full-resolution image: resizing maps x -> (x + 0.5) s - 0.5
-                s = np.array([src_cam.width / w, src_cam.height / h], np.float32)
-                x1 = (x1 + np.float32(0.5)) * s - np.float32(0.5)
-                image = src
+                # one cv2.transform pass (a float32 affine of the (x, y) channels)
+                x1, image = cv2.transform(x1, to_source), src
             else:
                 image = stored
-            views.append(cv2.remap(image, x1, None, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+            cv2.remap(image, x1, None, dst=views[i], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             Ks.append(K), Hs.append(H), params.append(p)
         Ks, Hs = np.stack(Ks), np.stack(Hs)
         angle = float(view_axis_angle_deg(Ks, Hs).max())
         return {
             "fisheye/image": stored,
             "fisheye/camera": cam.to_json(),
-            "perspective/image": np.stack(views),
+            "perspective/image": views,
             "perspective/K": Ks,
             "perspective/H": Hs,
             "perspective/params": np.stack(params),

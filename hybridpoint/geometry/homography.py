@@ -65,7 +65,7 @@ class HomographyConfig:
     fov_deg: tuple[float, float] = (80.0, 100.0)  # horizontal FOV of the centred pinhole K
     margin_px: float = 1.0  # every bilinear tap must lie this far inside the fisheye valid region
     max_tries: int = 200  # rejection sampling: draws per view before giving up
-    table_step: int = 4  # remap table: exact projection every 4 px, bilinear between (~0.01 px; 1 = every pixel)
+    table_step: int = 4  # remap table: exact projection every 4 px, Catmull-Rom between (~3e-3 px; 1 = every pixel)
     group_edges_deg: tuple[float, ...] = (30.0, 60.0)  # difficulty groups by the view axis' angle off the fisheye axis
 
     def __post_init__(self):
@@ -265,6 +265,33 @@ def _cell_mask(camera: CameraModel, margin_px: float) -> np.ndarray:
     return c
 
 
+@functools.lru_cache(maxsize=16)
+def _rounded_cell_mask(camera: CameraModel, margin_px: float) -> np.ndarray:
+    """(H, W) uint8, 255 where both cells x-1..x, y-1..y (clipped at 0) are in ``_cell_mask``.
+
+    cv2.remap with INTER_NEAREST reads pixel round(x1) (half to even); floor(x1) is
+    round(x1) or round(x1) - 1, so 255 at round(x1) guarantees the cell floor(x1)
+    (and its four taps) valid, whichever way a tie rounds. One nearest-neighbour remap
+    of this mask therefore checks a whole table (NaN and coordinates outside the image
+    read the border value 0). It is stricter than ``_cells_valid`` by at most one pixel.
+    """
+    c = _cell_mask(camera, margin_px)
+    n = c.copy()
+    n[:, 1:] &= c[:, :-1]
+    n[1:] &= n[:-1].copy()
+    out = n.astype(np.uint8) * np.uint8(255)
+    out.setflags(write=False)
+    return out
+
+
+def table_valid(x1: np.ndarray, rounded_cells: np.ndarray) -> bool:
+    """True if every entry of the table x1 (h, w, 2) float32 has its cell in ``_rounded_cell_mask``."""
+    import cv2
+
+    seen = cv2.remap(rounded_cells, x1, None, interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return bool(seen.min() == 255)
+
+
 def taps_valid(x1, ok, mask: np.ndarray) -> np.ndarray:
     """True where projection ``ok`` and all four bilinear taps of x1 (..., 2) lie in ``mask``.
 
@@ -322,69 +349,85 @@ def orient_homography(K, H) -> np.ndarray:
     return -H if r[2] < 0 else H
 
 
-@functools.lru_cache(maxsize=32)
-def _cubic_weights(n_out: int, step: int):
-    """Catmull-Rom (Keys, a = -1/2) interpolation of nodes at -step, 0, step, ... to pixels 0..n_out-1.
+@functools.lru_cache(maxsize=8)
+def _phase_weights(step: int) -> tuple[tuple[float, float, float, float], ...]:
+    """Catmull-Rom (Keys, a = -1/2) weights of the 4 nodes around each of the ``step`` pixel phases.
 
-    Returns (A (n_out, n_nodes) float32 weight matrix, taps (4, n_out) node indices,
-    w (4, n_out, 1, 1) float32 weights, j0 (n_out,) the node of each pixel's cell;
-    node 0 lies at -step).
+    Pixel i = q * step + p lies at node coordinate q + 1 + p / step (node 0 at -step),
+    so it interpolates nodes q .. q + 3 with the weights of phase f = p / step, rounded
+    to float32 once (the tables are float32).
     """
-    n_nodes = -(-(n_out - 1) // step) + 3
-    t = np.arange(n_out, dtype=np.float64) / step + 1.0
-    j0 = np.floor(t).astype(np.int64)
-    f = t - j0
-    w = 0.5 * np.stack([-f + 2 * f**2 - f**3, 2 - 5 * f**2 + 3 * f**3, f + 4 * f**2 - 3 * f**3, -f**2 + f**3])
-    taps = np.minimum(j0[None] - 1 + np.arange(4)[:, None], n_nodes - 1)
-    A = np.zeros((n_out, n_nodes))
-    for k in range(4):
-        np.add.at(A, (np.arange(n_out), taps[k]), w[k])
-    out = (A.astype(np.float32), taps, w.astype(np.float32)[:, :, None, None], j0)
-    for a in out:
-        a.setflags(write=False)
-    return out
+    out = []
+    for p in range(step):
+        f = p / step
+        w = 0.5 * np.array([-f + 2 * f**2 - f**3, 2 - 5 * f**2 + 3 * f**3, f + 4 * f**2 - 3 * f**3, -f**2 + f**3])
+        out.append(tuple(np.float32(x) for x in w))
+    return tuple(out)
+
+
+def _interleave_phases(g: np.ndarray, step: int, n: int, axis: int) -> np.ndarray:
+    """Catmull-Rom upsampling of nodes g (ny, nx, 2) float32 along ``axis`` (1 = x, 0 = y) to n pixels.
+
+    Polyphase: output pixel q * step + p = sum_k w_p[k] g[q + k] (node q + k along the
+    axis), one 4-tap ``cv2.sepFilter2D`` per phase p (anchor 0: a correlation over nodes
+    q .. q + 3), the phases interleaved. A NaN node makes every pixel whose 4-node kernel
+    touches it NaN (0 * NaN = NaN); a zero-weight node only meets pixels that sit on a
+    node, whose value is that exact node anyway.
+    """
+    import cv2
+
+    q = -(-n // step)
+    one = np.ones((1, 1), np.float32)
+    if axis == 1:
+        out = np.empty((g.shape[0], q, step) + g.shape[2:], np.float32)
+    else:
+        out = np.empty((q, step) + g.shape[1:], np.float32)
+    for p, w in enumerate(_phase_weights(step)):
+        k = np.array(w, np.float32)[None]
+        if axis == 1:
+            out[:, :, p] = cv2.sepFilter2D(g, cv2.CV_32F, k, one, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)[:, :q]
+        else:
+            out[:, p] = cv2.sepFilter2D(g, cv2.CV_32F, one, k, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)[:q]
+    if axis == 1:
+        return np.ascontiguousarray(out.reshape((g.shape[0], q * step) + g.shape[2:])[:, :n])
+    return out.reshape((q * step,) + g.shape[1:])[:n]
+
+
+@functools.lru_cache(maxsize=16)
+def _node_grid(w: int, h: int, step: int) -> np.ndarray:
+    """(ny, nx, 3) homogeneous view pixels [u, v, 1] of the table nodes (step 1: every pixel)."""
+    if step == 1:
+        u, v = np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)
+    else:  # one node before and two beyond each border: the kernels of the last pixels
+        u = (np.arange(-(-w // step) + 3, dtype=np.float64) - 1) * step
+        v = (np.arange(-(-h // step) + 3, dtype=np.float64) - 1) * step
+    grid = np.stack(np.broadcast_arrays(u[None, :], v[:, None], np.ones((1, 1))), axis=-1)
+    grid.setflags(write=False)
+    return grid
 
 
 def view_table(camera: CameraModel, K, H, size, step: int = 1) -> np.ndarray:
     """x1 (h, w, 2) float32: the fisheye pixel seen by every pixel of the (w, h) view (NaN where not valid).
 
     ``step`` = 1 projects every pixel. ``step`` > 1 projects the nodes of a grid every
-    ``step`` pixels (one node beyond each border) and interpolates them with separable
-    Catmull-Rom cubics (two small matrix products). The mapping is smooth over a valid
-    view, so for step 4 the table stays within ~1e-3 px of the exact projection
-    (checked in tests/hybridpoint/geometry/test_homography.py), far below cv2.remap's
-    own 1/32-px quantisation of the coordinates, at a fraction of the cost. A pixel is
-    NaN (invalid) unless all 4 x 4 nodes of its kernel project validly.
+    ``step`` pixels (one node before and two beyond each border) and interpolates them
+    with separable Catmull-Rom cubics (a polyphase filter: ``step`` fixed 4-tap kernels
+    per axis, one cv2.sepFilter2D each, no index gathers). The mapping is smooth
+    over a valid view, so for step 4 the table stays within ~3e-3 px of the exact
+    projection (checked in tests/hybridpoint/geometry/test_homography.py), below
+    cv2.remap's own 1/32-px quantisation of the coordinates, at a fraction of the cost
+    (camera.project runs on 1/16 of the points). A pixel is NaN (invalid) unless all
+    4 x 4 nodes of its kernel project validly: invalid nodes are NaN and propagate.
     """
     w, h = size
     M = np.linalg.inv(np.asarray(K, dtype=np.float64) @ np.asarray(H, dtype=np.float64))
-    if step == 1:
-        u, v = np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)
-    else:
-        Ax, _, _, jx = _cubic_weights(w, step)
-        Ay, ty, wy, jy = _cubic_weights(h, step)
-        u = (np.arange(Ax.shape[1], dtype=np.float64) - 1) * step
-        v = (np.arange(Ay.shape[1], dtype=np.float64) - 1) * step
-    # rays M [u, v, 1] by broadcasting (no (n, 3) homogeneous array); project normalises
-    rays = M[:, 0] * u[None, :, None] + (M[:, 1] * v[:, None, None] + M[:, 2])
+    rays = _node_grid(int(w), int(h), int(step)) @ M.T  # M [u, v, 1]; project normalises
     x1, ok = camera.project(rays)
-    ok &= np.all(np.isfinite(x1), axis=-1)
+    g = np.where(ok[..., None], x1, np.nan).astype(np.float32)  # project's pixels are NaN/inf only where not ok
     if step == 1:
-        return np.where(ok[..., None], x1, np.nan).astype(np.float32)
-    g = np.where(ok[..., None], x1, 0.0).astype(np.float32)
-    # x: one small matrix product over the node rows; y: 4 row gathers (the kernel is sparse)
-    t = np.einsum("xn,mnc->mxc", Ax, g, optimize=True)
-    out = wy[0] * t[ty[0]] + wy[1] * t[ty[1]] + wy[2] * t[ty[2]] + wy[3] * t[ty[3]]
-    # kernel support: nodes j0-1 .. j0+2 in both directions must all be valid
-    bad = ~ok
-    bx = np.zeros_like(bad)
-    for k in range(-1, 3):
-        bx[:, 1:-2] |= bad[:, 1 + k:bad.shape[1] - 2 + k]
-    by = np.zeros_like(bad)
-    for k in range(-1, 3):
-        by[1:-2] |= bx[1 + k:bad.shape[0] - 2 + k]
-    out[by[np.minimum(jy, by.shape[0] - 3)][:, np.minimum(jx, by.shape[1] - 3)]] = np.nan
-    return out
+        return g
+    # x first on the nodes (the small array), then y straight into the (h, w, 2) table
+    return _interleave_phases(_interleave_phases(g, step, w, axis=1), step, h, axis=0)
 
 
 def view_valid(camera: CameraModel, K, H, size, margin_px: float = 1.0, points=None) -> np.ndarray:
@@ -409,7 +452,8 @@ def sample_view(rng: np.random.Generator, camera: CameraModel, cfg: HomographyCo
     draw is kept only if every pixel of the (w, h) = cfg.size view has all four
     bilinear taps inside ``support_mask(camera, cfg.margin_px)``: a cheap probe of the
     border and a coarse interior grid first, then the whole remap table that renders
-    the view (``view_table`` with ``cfg.table_step``). Raises InputError after
+    the view (``view_table`` with ``cfg.table_step``, checked by ``table_valid``, which is
+    at most one pixel stricter than the four-tap rule). Raises InputError after
     ``cfg.max_tries`` rejected draws.
     """
     K, H, params, _ = sample_view_table(rng, camera, cfg)
@@ -425,6 +469,7 @@ def sample_view_table(rng: np.random.Generator, camera: CameraModel, cfg: Homogr
     probe = _probe_points(tuple(cfg.size))
     w, h = cfg.size
     cells = _cell_mask(camera, float(cfg.margin_px))
+    rounded = _rounded_cell_mask(camera, float(cfg.margin_px))
     for _ in range(cfg.max_tries):
         fov = cfg.fov_deg[0] + (cfg.fov_deg[1] - cfg.fov_deg[0]) * rng.random()
         K = perspective_K(fov, cfg.size)
@@ -436,7 +481,8 @@ def sample_view_table(rng: np.random.Generator, camera: CameraModel, cfg: Homogr
         if not (ok.all() and _cells_valid(x1, cells).all()):
             continue
         x1 = view_table(camera, K, H, cfg.size, cfg.table_step)
-        if _cells_valid(x1, cells).all():
+        # the whole table that renders the view, in one nearest-neighbour remap of the mask
+        if table_valid(x1, rounded):
             return K, H, params, x1
     fov = getattr(camera, "fov_deg", None)
     raise InputError(

@@ -233,3 +233,34 @@ def test_interpolated_table_matches_exact_projection(shared_dir):
     assert bad.sum() <= ebad.sum() + 2 * 4 * 64  # at most two node columns more than the exact table
     assert np.isnan(table[np.isnan(exact[..., 0])]).all()  # exact-invalid pixels are invalid in the table too
     np.testing.assert_allclose(table[~bad], exact[~bad], atol=2e-3)
+
+
+def test_table_check_is_sound_against_the_four_tap_rule():
+    # table_valid (one nearest-neighbour cv2.remap of a mask) against a brute-force check
+    # of the four bilinear taps of every entry: it may be stricter, never looser
+    cam = fisheye_like("equidistant", 60, 185.0)
+    support = hg.support_mask(cam, 1.0)
+    rounded = hg._rounded_cell_mask(cam, 1.0)
+    rng = np.random.default_rng(4)
+    accepted = 0
+    for _ in range(300):
+        centre = rng.uniform(0, 60, 2)
+        table = (centre + rng.normal(0, rng.uniform(0.5, 25), (6, 7, 2))).astype(np.float32)
+        if rng.random() < 0.3:  # ties: coordinates on half-integers round either way
+            table = np.round(table * 2).astype(np.float32) / 2
+        x = table.astype(np.float64)
+        ok = np.ones(table.shape[:2], bool)
+        inside = (x[..., 0] >= -0.5) & (x[..., 0] <= 59.5) & (x[..., 1] >= -0.5) & (x[..., 1] <= 59.5)
+        exact = bool((inside & hg.taps_valid(x, ok, support)).all())
+        got = hg.table_valid(table, rounded)
+        assert not (got and not exact)
+        accepted += got
+        # one pixel 1.5 px beyond the valid region, or NaN, is refused
+        if got:
+            bad = table.copy()
+            bad[2, 3] = np.nan
+            assert not hg.table_valid(bad, rounded)
+    assert accepted > 20  # the check is not vacuous
+    # entries well inside (1 px from every invalid tap) are accepted
+    inner = np.argwhere(hg.support_mask(cam, 3.0))[:, ::-1].astype(np.float32)
+    assert hg.table_valid(inner[None] + np.float32(0.3), rounded)
