@@ -73,7 +73,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridpoint.io import InputError, atomic_path, read_json, write_json_atomic, write_text_atomic
+from hybridpoint.io import InputError, atomic_path, png_size, read_json, write_json_atomic, write_text_atomic
 
 FISHEYE_CAMERAS = ("image_02", "image_03")
 _IMAGE_RE = re.compile(r"^(\d{10})\.png$")
@@ -433,16 +433,6 @@ def choose_test(locs: list[Location], cfg: Kitti360Config, report: Report) -> di
 # -- writing ---------------------------------------------------------------------------
 
 
-def _png_size(path: Path) -> tuple[int, int] | None:
-    import struct
-
-    with open(path, "rb") as f:
-        head = f.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-        return None
-    return struct.unpack(">II", head[16:24])
-
-
 def place_file(src: Path, dst: Path, link: bool) -> bool:
     """Hard-link (or copy) ``src`` to ``dst`` atomically; skip if ``dst`` exists. True if ``dst`` is a link of ``src``."""
     if not dst.exists():
@@ -486,7 +476,7 @@ def _write_folder(folder: Path, items: list[tuple[Location, str]], camera_json: 
 def _check_sizes(items: list[tuple[Location, str]], size: tuple[int, int], report: Report) -> list[tuple[Location, str]]:
     keep = []
     for loc, cam in items:
-        got = _png_size(loc.images[cam])
+        got = png_size(loc.images[cam])
         if got is None or tuple(got) != tuple(size):
             why = "not a PNG" if got is None else f"image is {got[0]}x{got[1]}, calibration says {size[0]}x{size[1]}"
             report.skip(loc.sequence, cam, why, [loc.frame])

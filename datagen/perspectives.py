@@ -19,7 +19,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import numpy as np
 
 from hybridpoint.geometry.cameras import CameraModel, camera_from_dict, camera_from_json, load_camera
 from hybridpoint.geometry.homography import HomographyConfig, difficulty_group, sample_view_table, view_axis_angle_deg
-from hybridpoint.io import InputError, read_image
+from hybridpoint.io import InputError, image_size, read_image
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -72,26 +71,6 @@ class FisheyeEntry:
     image: str  # file name relative to the folder
     source: str  # location id: the split never puts one location in both parts
     id: str  # stored as source/id
-
-
-def png_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG header without decoding; None if not a PNG."""
-    with open(path, "rb") as f:
-        head = f.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-        return None
-    return struct.unpack(">II", head[16:24])
-
-
-def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of an image file (PNG: from the header; others: decoded)."""
-    if not path.is_file():
-        raise InputError(f"{path}: file not found")
-    s = png_size(path)
-    if s is not None:
-        return s
-    img = read_image(path, grayscale=True)
-    return img.shape[1], img.shape[0]
 
 
 def _manifest_entries(folder: Path) -> list[FisheyeEntry]:

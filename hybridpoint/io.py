@@ -100,6 +100,29 @@ def read_image(path: str | os.PathLike, grayscale: bool = False) -> np.ndarray:
     return img
 
 
+def png_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """(width, height) from a PNG header without decoding; None if not a PNG."""
+    import struct
+
+    with open(path, "rb") as f:
+        head = f.read(24)
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return struct.unpack(">II", head[16:24])
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) of an image file (PNG: from the header; others: decoded)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    s = png_size(path)
+    if s is not None:
+        return s
+    img = read_image(path, grayscale=True)
+    return img.shape[1], img.shape[0]
+
+
 def write_png_atomic(path: str | os.PathLike, image: np.ndarray, compression: int = 3) -> None:
     """Write (H, W) gray or (H, W, 3) RGB uint8 as PNG, atomically. Same input, same bytes."""
     import cv2
