@@ -21,7 +21,7 @@ from .shapes import PRIMITIVES, ShapesConfig, make_shapes_set
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=str), default=None, help="TOML/JSON overrides of ShapesConfig (e.g. min_contrast = 50).")
 @click.option("--samples-per-shard", type=int, default=1024, show_default=True, help="Samples per HDF5 shard.")
 @click.option("--workers", type=int, default=1, show_default=True, help="Worker processes (same bytes for any number).")
-@click.option("--shard-index", type=int, default=0, show_default=True, help="This job's slice (0-based): it makes shards i with i %% N == I.")
+@click.option("--shard-index", type=int, default=0, show_default=True, help="This job's slice (0-based): it makes shards i with i % N == I.")
 @click.option("--num-shards", type=int, default=1, show_default=True, help="Job-array size; run merge-index when all slices are done.")
 def synthetic_shapes(out, count, size, seed, primitives, clean, config_file, samples_per_shard, workers, shard_index, num_shards):
     """Draw the synthetic-shapes detector pre-training set into a shapes shard set.
