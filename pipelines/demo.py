@@ -47,8 +47,11 @@ REPO = Path(__file__).resolve().parents[1]
 @click.option("--model", default="tiny", show_default=True, help="Model preset (tiny trains on a CPU; paper on GPUs).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--workers", type=int, default=2, show_default=True, help="Processes for data generation and loading.")
+@click.option("--baseline/--no-baseline", default=False, show_default=True,
+              help="Also train the perspective-only baseline (same recipe, pinhole images only) and evaluate it.")
+@click.option("--baseline-model", default="superpoint", show_default=True, help="Preset of the perspective-only baseline.")
 def main(out: Path, cubemaps: Path, train_locs: str, test_locs: str, scale: int, rounds: int, model: str,
-         device: str, workers: int) -> None:
+         device: str, workers: int, baseline: bool, baseline_model: str) -> None:
     """Run the demo pipeline (see the module docstring); --help lists the knobs.
 
     \b
@@ -79,23 +82,24 @@ def main(out: Path, cubemaps: Path, train_locs: str, test_locs: str, scale: int,
                              "--seed", 0, *w, log=log)
 
     # 3-4: MagicPoint on shapes, Homographic Adaptation rounds, joint training.
-    cfg = REPO / "configs"
-    common = ["--model", model, "--device", device, "--workers", workers]
-    ckpt = steps.train(out / "det0", "--shards", shapes, "--config", cfg / "demo-detector.toml",
-                       "--steps", 300 * scale, *common, log=log)
-    labels = None
-    for r in range(1, rounds + 1):
-        labels = steps.label(hybrid_train, ckpt, f"round{r}", "--config", cfg / "demo-adaptation.toml",
-                             "--device", device, log=log)
-        if r < rounds:
-            ckpt = steps.train(out / f"det{r}", "--shards", hybrid_train, "--labels", labels, "--init", ckpt,
-                               "--config", cfg / "demo-detector.toml", "--steps", 150 * scale, *common, log=log)
-    ckpt = steps.train(out / "joint", "--shards", hybrid_train, "--labels", labels, "--init", ckpt,
-                       "--config", cfg / "demo-joint.toml", "--steps", 200 * scale, *common, log=log)
+    ckpt = train_model(out, "", model, shapes, hybrid_train, scale, rounds, device, workers, log)
+    methods = f"ours={ckpt},sift,orb,akaze,brisk"
+
+    # The perspective-only stand-in for SuperPoint: the same recipe on pinhole images
+    # only (the "fisheye" slot of its hybrid set holds a 120-degree pinhole image).
+    if baseline:
+        cubes = out / "cubemaps" / "train"
+        persp_src = steps.cubemap2fisheye(
+            cubes, out / "persp-train-src", "--model", "pinhole", "--fov", 120, "--size", 640,
+            "--rotations", 16 * scale, "--max-tilt", 30, "--seed", 2, *w, log=log)
+        persp_train = steps.shard_set("sample-perspectives", persp_src, out / "persp-train", "--k", 5,
+                                      "--size", 320, "--seed", 2, "--config", REPO / "configs" / "perspective-only-views.toml",
+                                      *w, log=log)
+        base = train_model(out, "persp-", baseline_model, shapes, persp_train, scale, rounds, device, workers, log)
+        methods += f",{baseline_model}-persp={base}"
 
     # 5-6: evaluation against the OpenCV baselines, contact sheets.
-    ev = steps.evaluate(hybrid_test, out / "eval", "ours,sift,orb,akaze,brisk", "--checkpoint", ckpt,
-                        "--device", device, log=log)
+    ev = steps.evaluate(hybrid_test, out / "eval", methods, "--device", device, log=log)
     for s in (hybrid_train, shapes):
         sheet = out / f"{s.name}-sheet.png"
         if not steps.done(sheet, "contact sheet"):
@@ -106,6 +110,24 @@ def main(out: Path, cubemaps: Path, train_locs: str, test_locs: str, scale: int,
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"\nDone in {summary['seconds']} s. Report: {ev / 'report.md'}")
     print((ev / "report.md").read_text(encoding="utf-8").split("\n\n")[0] if (ev / "report.md").exists() else "")
+
+
+def train_model(out: Path, prefix: str, model: str, shapes: Path, hybrid: Path, scale: int, rounds: int,
+                device: str, workers: int, log: Path) -> Path:
+    """MagicPoint on shapes, `rounds` of Homographic Adaptation on `hybrid`, then the joint stage."""
+    cfg = REPO / "configs"
+    common = ["--model", model, "--device", device, "--workers", workers]
+    ckpt = steps.train(out / f"{prefix}det0", "--shards", shapes, "--config", cfg / "demo-detector.toml",
+                       "--steps", 300 * scale, *common, log=log)
+    labels = None
+    for r in range(1, rounds + 1):
+        labels = steps.label(hybrid, ckpt, f"round{r}", "--config", cfg / "demo-adaptation.toml",
+                             "--device", device, log=log)
+        if r < rounds:
+            ckpt = steps.train(out / f"{prefix}det{r}", "--shards", hybrid, "--labels", labels, "--init", ckpt,
+                               "--config", cfg / "demo-detector.toml", "--steps", 150 * scale, *common, log=log)
+    return steps.train(out / f"{prefix}joint", "--shards", hybrid, "--labels", labels, "--init", ckpt,
+                       "--config", cfg / "demo-joint.toml", "--steps", 200 * scale, *common, log=log)
 
 
 if __name__ == "__main__":
