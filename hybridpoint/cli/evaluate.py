@@ -31,7 +31,8 @@ def _floats(text: str | None, name: str):
 @click.option("--limit", type=int, default=None, help="Evaluate only the first N samples (0 = all).")
 @click.option("--device", default=None, help="Torch device for learned methods (default: cuda if available).")
 @click.option("--batch-size", type=int, default=None, help="Images per forward pass of learned methods. [8]")
-def evaluate_cmd(set_dir, methods, checkpoint, out_dir, config_file, eps, max_fisheye, max_perspective, figures, limit, device, batch_size):
+@click.option("--threads", type=int, default=0, show_default=True, help="Torch CPU threads for learned methods; 0 = auto (idle CPUs by load average, or OMP_NUM_THREADS).")
+def evaluate_cmd(set_dir, methods, checkpoint, out_dir, config_file, eps, max_fisheye, max_perspective, figures, limit, device, batch_size, threads):
     """Evaluate keypoints and descriptors of several methods on the fisheye/perspective
     pairs of a hybrid shard set (repeatability, matching score, precision, matches).
 
@@ -54,6 +55,10 @@ def evaluate_cmd(set_dir, methods, checkpoint, out_dir, config_file, eps, max_fi
                                  max_perspective=max_perspective, figures=figures, limit=limit).items() if v is not None}
     meth = {k: v for k, v in dict(device=device, batch_size=batch_size).items() if v is not None}
     cfg = dataclasses.replace(cfg, **top, method=dataclasses.replace(cfg.method, **meth))
+    from ..eval.methods import OPENCV_METHODS, configure_torch_threads
+
+    if any(t.strip() and t.strip() not in OPENCV_METHODS for t in cfg.methods.split(",")):  # OpenCV-only runs never import torch
+        configure_torch_threads(threads)
     path = evaluate_set(set_dir, out_dir, cfg)
     click.echo(f"wrote {path} and {path.parent / 'report.md'}")
 

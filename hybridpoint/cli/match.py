@@ -19,8 +19,9 @@ from .common import run_cli
 @click.option("--threshold", type=float, default=3.0, show_default=True, help="RANSAC inlier threshold, perspective pixels.")
 @click.option("--max-fisheye", type=int, default=1000, show_default=True, help="Top fisheye keypoints by score.")
 @click.option("--max-perspective", type=int, default=300, show_default=True, help="Top perspective keypoints by score.")
+@click.option("--threads", type=int, default=0, show_default=True, help="Torch CPU threads for learned methods; 0 = auto (idle CPUs by load average, or OMP_NUM_THREADS).")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder (matches.json, matches.png).")
-def match_cmd(fisheye, perspective, camera_path, checkpoint, method, perspective_k, estimate, model, threshold, max_fisheye, max_perspective, out_dir):
+def match_cmd(fisheye, perspective, camera_path, checkpoint, method, perspective_k, estimate, model, threshold, max_fisheye, max_perspective, threads, out_dir):
     """Detect, describe and match keypoints between a fisheye and a perspective image.
 
     Prints the number of matches; writes OUT/matches.json and OUT/matches.png.
@@ -33,8 +34,11 @@ def match_cmd(fisheye, perspective, camera_path, checkpoint, method, perspective
     """
     from ..eval.estimate import EstimateConfig
     from ..eval.matching import MatchConfig, match_images, parse_K
+    from ..eval.methods import OPENCV_METHODS, configure_torch_threads
 
     K = parse_K(perspective_k) if perspective_k else None
+    if method.strip() not in OPENCV_METHODS:  # OpenCV methods never import torch
+        configure_torch_threads(threads)
     cfg = MatchConfig(method=method, checkpoint=checkpoint or "", max_fisheye=max_fisheye, max_perspective=max_perspective,
                       estimate=estimate, estimate_cfg=EstimateConfig(model=model, threshold_px=threshold))
     res = match_images(fisheye, perspective, camera_path, out_dir, cfg, K)

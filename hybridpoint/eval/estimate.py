@@ -63,7 +63,9 @@ def fit_homography(r1: np.ndarray, r2: np.ndarray) -> np.ndarray:
     a = np.concatenate([z, -r2[:, 2:3] * r1, r2[:, 1:2] * r1], axis=1)
     b = np.concatenate([r2[:, 2:3] * r1, z, -r2[:, 0:1] * r1], axis=1)
     A = np.concatenate([a, b], axis=0)
-    M = np.linalg.svd(A)[2][-1].reshape(3, 3)
+    # only V is needed: the thin SVD skips the (2N, 2N) U (0.3 s at N = 1000); with fewer
+    # than 9 rows (N = 4) the null vector is only in the full V
+    M = np.linalg.svd(A, full_matrices=len(A) < 9)[2][-1].reshape(3, 3)
     # sign: inlier rays must point forward (r2 . M r1 > 0 for most of them)
     if np.sum(np.einsum("ij,ij->i", r1 @ M.T, r2)) < 0:
         M = -M
@@ -87,8 +89,77 @@ def reprojection_errors(M: np.ndarray, r1: np.ndarray, x2: np.ndarray, K: np.nda
     return np.where(front, e, np.inf)
 
 
+def fit_homographies(r1: np.ndarray, r2: np.ndarray) -> np.ndarray:
+    """Batched ``fit_homography``: rays (B, S, 3) -> (B, 3, 3), same sign and scale rules."""
+    z = np.zeros_like(r1)
+    a = np.concatenate([z, -r2[..., 2:3] * r1, r2[..., 1:2] * r1], axis=-1)
+    b = np.concatenate([r2[..., 2:3] * r1, z, -r2[..., 0:1] * r1], axis=-1)
+    A = np.concatenate([a, b], axis=1)  # (B, 2S, 9); full_matrices: the last row of V^T spans the null space
+    M = np.linalg.svd(A)[2][:, -1].reshape(-1, 3, 3)
+    flip = np.einsum("bij,bsj,bsi->b", M, r1, r2) < 0
+    M[flip] *= -1.0
+    d = np.abs(np.linalg.det(M))
+    return M / np.where(d > 1e-300, np.cbrt(d), 1.0)[:, None, None]
+
+
+def fit_rotations(r1: np.ndarray, r2: np.ndarray) -> np.ndarray:
+    """Batched ``fit_rotation``: rays (B, S, 3) -> (B, 3, 3) rotations."""
+    U, _, Vt = np.linalg.svd(np.einsum("bsi,bsj->bij", r2, r1))
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.zeros((len(U), 3, 3))
+    D[:, 0, 0] = D[:, 1, 1] = 1.0
+    D[:, 2, 2] = np.where(d == 0, 1.0, d)
+    return U @ D @ Vt
+
+
+def batch_reprojection_errors(M: np.ndarray, r1: np.ndarray, x2: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``reprojection_errors`` for B models (B, 3, 3) at once: (B, N) pixels, inf behind."""
+    q = (K @ M) @ r1.T  # (B, 3, N): one matmul, coordinates kept in separate contiguous rows
+    front = q[:, 2] > 1e-12
+    z = np.where(front, q[:, 2], 1.0)
+    dx = q[:, 0] / z - x2[:, 0]
+    dy = q[:, 1] / z - x2[:, 1]
+    e = np.sqrt(dx * dx + dy * dy)
+    e[~front] = np.inf
+    return e
+
+
+def ransac_iterations(inlier_ratio, sample_size: int, confidence: float) -> np.ndarray:
+    """The standard adaptive bound: draws needed so that an all-inlier sample was drawn
+    with probability ``confidence``: ceil(log(1 - p) / log(1 - w^s)); 0 at w = 1, a huge
+    number at w = 0. Vectorised over ``inlier_ratio``."""
+    w = np.asarray(inlier_ratio, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        good = np.clip(w, 0.0, 1.0) ** sample_size
+        n = np.log(1.0 - confidence) / np.log1p(-np.minimum(good, 1.0))
+    n = np.where(good >= 1.0, 0.0, np.where(good <= 0.0, np.inf, np.ceil(np.maximum(n, 0.0))))
+    return np.minimum(n, 2.0**62)
+
+
+def _draw_samples(rng: np.random.Generator, n: int, size: int, count: int) -> np.ndarray:
+    """(count, size) index samples, each without repetition (rows with repeats are redrawn)."""
+    idx = rng.integers(0, n, (count, size))
+    while True:
+        srt = np.sort(idx, axis=1)
+        bad = np.flatnonzero((srt[:, 1:] == srt[:, :-1]).any(axis=1))
+        if bad.size == 0:
+            return idx
+        idx[bad] = rng.integers(0, n, (bad.size, size))
+
+
+RANSAC_BATCH = 256  # hypotheses fitted and scored per vectorised round (bounded by N, see below)
+
+
 def estimate_from_rays(r1: np.ndarray, x2: np.ndarray, K: np.ndarray, cfg: EstimateConfig | None = None) -> EstimateResult:
-    """RANSAC fit of x2 ~ K M r1 from fisheye rays r1 (N, 3) and perspective pixels x2 (N, 2)."""
+    """RANSAC fit of x2 ~ K M r1 from fisheye rays r1 (N, 3) and perspective pixels x2 (N, 2).
+
+    Vectorised: hypotheses are drawn, fitted (batched SVD) and scored against all
+    matches in rounds of up to ``RANSAC_BATCH``. Within a round, the best-so-far model
+    and the adaptive bound ``ransac_iterations`` are tracked per hypothesis in draw
+    order, so the search stops at exactly the hypothesis where a sequential RANSAC
+    would stop (at most ``cfg.max_iterations``); a model replaces the best only if it
+    has more inliers, or as many with a lower mean inlier error.
+    """
     cfg = cfg or EstimateConfig()
     if cfg.model not in MIN_SAMPLES:
         raise InputError(f"estimate: unknown model {cfg.model!r} (known: {', '.join(MIN_SAMPLES)})")
@@ -100,27 +171,44 @@ def estimate_from_rays(r1: np.ndarray, x2: np.ndarray, K: np.ndarray, cfg: Estim
         raise InputError(f"estimate: {n} matches, the {cfg.model} model needs at least {s}")
     r2 = np.concatenate([x2, np.ones((n, 1))], axis=1) @ np.linalg.inv(K).T
     r2 /= np.linalg.norm(r2, axis=1, keepdims=True)
-    fit = fit_homography if cfg.model == "homography" else fit_rotation
+    fits = fit_homographies if cfg.model == "homography" else fit_rotations
     rng = np.random.default_rng(cfg.seed)
-    best, best_key, it, needed = None, (-1, math.inf), 0, cfg.max_iterations
-    while it < min(needed, cfg.max_iterations):
-        it += 1
-        idx = rng.choice(n, size=s, replace=False)
-        M = fit(r1[idx], r2[idx])
-        if not np.all(np.isfinite(M)):
-            continue
-        err = reprojection_errors(M, r1, x2, K)
+    # scoring key, lexicographic (more inliers, then lower mean error) as one float:
+    # count - mean / (threshold + 1) with 0 <= mean <= threshold
+    scale = 1.0 / (cfg.threshold_px + 1.0)
+    best, best_key, best_count, it = None, -math.inf, 0, 0
+    cap = int(max(8, min(RANSAC_BATCH, 4_000_000 // max(3 * n, 1))))  # bounds the (B, 3, N) arrays
+    batch = min(32, cap)  # rounds grow 32, 64, ... to cap: easy pairs stop after a few dozen draws
+    limit = max(int(cfg.max_iterations), 0)
+    while it < limit and it < ransac_iterations(best_count / n, s, cfg.confidence):
+        b = min(batch, limit - it)
+        batch = min(2 * batch, cap)
+        idx = _draw_samples(rng, n, s, b)
+        M = fits(r1[idx], r2[idx])
+        finite = np.all(np.isfinite(M), axis=(1, 2))
+        M = np.where(finite[:, None, None], M, 0.0)
+        err = batch_reprojection_errors(M, r1, x2, K)
         inl = err <= cfg.threshold_px
-        key = (int(inl.sum()), float(err[inl].mean()) if inl.any() else math.inf)
-        if key[0] > best_key[0] or (key[0] == best_key[0] and key[1] < best_key[1]):
-            best, best_key = M, key
-            w = key[0] / n
-            if w >= 1.0:
-                needed = it
-            elif w > 0:
-                needed = int(math.ceil(math.log(1 - cfg.confidence) / math.log(max(1 - w**s, 1e-300))))
+        cnt = inl.sum(1)
+        mean = np.where(cnt > 0, np.where(inl, err, 0.0).sum(1) / np.maximum(cnt, 1), 0.0)
+        key = np.where(finite, cnt - scale * mean, -math.inf)
+        # running best in draw order (strict improvement only), then the running bound
+        prev = np.maximum.accumulate(np.concatenate([[best_key], key]))[:-1]
+        improved = key > prev
+        owner = np.maximum.accumulate(np.where(improved, np.arange(b), -1))  # index of the running best (-1: earlier)
+        run_count = np.where(owner >= 0, cnt[np.maximum(owner, 0)], best_count)
+        needed = ransac_iterations(run_count / n, s, cfg.confidence)
+        stop = np.flatnonzero(it + np.arange(1, b + 1) >= np.minimum(needed, limit))
+        last = int(stop[0]) if stop.size else b - 1
+        if owner[last] >= 0:
+            j = int(owner[last])
+            best, best_key, best_count = M[j], float(key[j]), int(cnt[j])
+        it += last + 1
+        if stop.size:
+            break
     if best is None:
         raise InputError(f"estimate: no {cfg.model} model could be fitted to the {n} matches (degenerate rays)")
+    fit = fit_homography if cfg.model == "homography" else fit_rotation
     err = reprojection_errors(best, r1, x2, K)
     inl = err <= cfg.threshold_px
     for _ in range(cfg.refinements):

@@ -180,6 +180,37 @@ class HybridPointMethod(Method):
         }
 
 
+def configure_torch_threads(threads: int = 0) -> int:
+    """Set torch's intra-op threads for a command run (call from CLIs only, never at import).
+
+    ``threads`` > 0: that many. 0 (auto): torch's default (the physical cores, or
+    OMP_NUM_THREADS / MKL_NUM_THREADS when set, which are then left alone), lowered to
+    the CPUs this process may use that the 1-minute load average leaves idle, at least
+    1. Why: on a busy machine, OpenMP threads that cannot get a core stall every
+    parallel region; measured on 2 loaded cores (load 2.6), the 640x640 ``tiny``
+    extraction took 0.52 s with 1 thread and 0.6-1.6 s with 2, and the heatmap NMS
+    25 ms vs 330 ms. Results do not depend on the thread count (checked bitwise for
+    the tiny and small presets). Returns the number set.
+    """
+    import os
+
+    import torch
+
+    if threads > 0:
+        n = int(threads)
+    elif os.environ.get("OMP_NUM_THREADS") or os.environ.get("MKL_NUM_THREADS"):
+        return torch.get_num_threads()
+    else:
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        try:
+            idle = cpus - os.getloadavg()[0]
+        except OSError:  # no load average on this platform
+            idle = cpus
+        n = max(1, min(torch.get_num_threads(), cpus, int(round(idle))))
+    torch.set_num_threads(n)
+    return n
+
+
 def _to_numpy(x) -> np.ndarray:
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()

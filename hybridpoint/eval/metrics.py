@@ -86,24 +86,36 @@ def pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(Na, Nb) Euclidean distances between (Na, 2) and (Nb, 2) points."""
     a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
-    return np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))
+    dx = a[:, None, 0] - b[None, :, 0]  # per coordinate: no (Na, Nb, 2) temporary
+    dy = a[:, None, 1] - b[None, :, 1]
+    return np.sqrt(dx * dx + dy * dy)
 
 
-def repeatability(x1_in_2: np.ndarray, x2: np.ndarray, eps: float) -> float:
+def nearest_distances(x1_in_2: np.ndarray, x2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N1,) distance from each mapped fisheye point to its nearest perspective point and
+    (N2,) the reverse; empty when either set is (one distance matrix serves every eps)."""
+    if len(x1_in_2) == 0 or len(x2) == 0:
+        return np.zeros(0), np.zeros(0)
+    d = pairwise_distances(x1_in_2, x2)
+    return d.min(axis=1), d.min(axis=0)
+
+
+def repeatability(x1_in_2: np.ndarray, x2: np.ndarray, eps: float, nearest=None) -> float:
     """SuperPoint's repeatability: (N1 repeated + N2 repeated) / (N1 + N2).
 
     A fisheye point repeats if a perspective point lies within ``eps`` (<=) of its
     mapping; a perspective point repeats if a mapped fisheye point lies within eps.
-    NaN when both sets are empty.
+    NaN when both sets are empty. ``nearest``: ``nearest_distances(x1_in_2, x2)`` if
+    already computed.
     """
     n1, n2 = len(x1_in_2), len(x2)
     if n1 + n2 == 0:
         return float("nan")
     if n1 == 0 or n2 == 0:
         return 0.0
-    d = pairwise_distances(x1_in_2, x2)
-    rep1 = int((d.min(axis=1) <= eps).sum())
-    rep2 = int((d.min(axis=0) <= eps).sum())
+    near1, near2 = nearest if nearest is not None else nearest_distances(x1_in_2, x2)
+    rep1 = int((near1 <= eps).sum())
+    rep2 = int((near2 <= eps).sum())
     return (rep1 + rep2) / (n1 + n2)
 
 
@@ -145,10 +157,11 @@ def pair_metrics(
     err = match_errors(matches, kept.x1_in_2, kept.x2)
     n1, n2, m = len(kept.idx1), len(kept.idx2), len(matches)
     values: dict = {"n1": n1, "n2": n2, "matches": m}
+    nearest = nearest_distances(kept.x1_in_2, kept.x2)  # one (N1, N2) distance matrix for all eps
     for e in eps:
         tag = format_eps(e)
         correct = int((err <= e).sum())
-        values[f"rep@{tag}"] = repeatability(kept.x1_in_2, kept.x2, e)
+        values[f"rep@{tag}"] = repeatability(kept.x1_in_2, kept.x2, e, nearest)
         values[f"mms@{tag}"] = matching_score(correct, n1, n2)
         values[f"precision@{tag}"] = correct / m if m else float("nan")
         values[f"correct@{tag}"] = correct

@@ -9,6 +9,7 @@ training state), and accepts state dicts saved from a DDP (``module.``) or
 
 from __future__ import annotations
 
+import copy
 import pickle
 from pathlib import Path
 
@@ -211,6 +212,31 @@ class HybridPoint(nn.Module):
             self.net.train(was_training)
         return results  # type: ignore[return-value]
 
+    def _inference_net(self) -> nn.Module:
+        """The network ``extract`` runs: a copy of ``self.net`` with every batch norm folded
+        into the convolution before it and, on CPU, channels-last weights.
+
+        Both are pure speed-ups of the same function (equal up to float rounding, ~1e-7 on
+        the outputs): on CPU the 640x640 forward of ``tiny`` is ~2.4x faster (channels-last
+        oneDNN convolutions for the narrow full-resolution layers; no separate batch-norm
+        passes, a fifth of its time), ``small`` ~1.6x, ``paper`` ~1.1x (compute-bound). The copy is rebuilt whenever a weight or
+        buffer of ``self.net`` changes (its storage, version counter or device), so
+        training between calls, ``load_state_dict`` or ``.to(device)`` are seen.
+        """
+        tensors = [*self.net.parameters(), *self.net.buffers()]
+        key = tuple((t.data_ptr(), _version(t), str(t.device)) for t in tensors)
+        cached = self.__dict__.get("_inference_cache")  # in __dict__: not a submodule, not in state_dict
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        with torch.inference_mode(False), torch.no_grad():
+            net = fold_batch_norm(copy.deepcopy(self.net).eval())
+            for p in net.parameters():
+                p.requires_grad_(False)
+            if self.device.type == "cpu":
+                net = net.to(memory_format=torch.channels_last)
+        self.__dict__["_inference_cache"] = (key, net)
+        return net
+
     def _inputs(self, images, valid_masks):
         if isinstance(images, torch.Tensor) and images.ndim == 4:
             if images.shape[1] != 1:
@@ -245,7 +271,7 @@ class HybridPoint(nn.Module):
             batch.append(F.pad(t[None], (0, wp - w, 0, hp - h), mode="replicate")[0] if (h, w) != (hp, wp) else t)
             valid[j, :h, :w] = True if masks[i] is None else masks[i]
         x = torch.stack(batch).to(dev)
-        out = self.net(x)
+        out = self._inference_net()(x)
         heat = logits_to_heatmap(out["logits"])
         picked = select_keypoints(heat, threshold, max_keypoints, nms_radius, border, valid.to(dev), sizes)
         descs = sample_descriptors(out["descriptors"], [k for k, _ in picked])
@@ -260,6 +286,32 @@ class HybridPoint(nn.Module):
                     "scores": sc.float().cpu().numpy(),
                     "descriptors": d.cpu().numpy().astype(np.float32),
                 }
+
+
+def fold_batch_norm(module: nn.Module) -> nn.Module:
+    """Fold every eval-mode ``BatchNorm2d`` that directly follows a ``Conv2d`` in an
+    ``nn.Sequential`` into that convolution (in place; the BN becomes an Identity).
+
+    conv(x) * g / sqrt(v + e) + (b - m g / sqrt(v + e)) is one convolution with scaled
+    weights and a bias. Only for inference: the folded BN no longer normalises batches.
+    """
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for seq in [m for m in module.modules() if isinstance(m, nn.Sequential)]:
+        names = list(seq._modules)
+        for a, b in zip(names, names[1:]):
+            conv, bn = seq._modules[a], seq._modules[b]
+            if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d) and not bn.training and bn.track_running_stats:
+                seq._modules[a] = fuse_conv_bn_eval(conv, bn)
+                seq._modules[b] = nn.Identity()
+    return module
+
+
+def _version(t: torch.Tensor) -> int:
+    try:
+        return t._version
+    except RuntimeError:  # inference tensors (created under inference_mode) keep no version counter
+        return -1
 
 
 def _padded(hw) -> tuple[int, int]:

@@ -80,3 +80,68 @@ def test_too_few_matches_is_an_input_error():
     cam, K, x1, x2, _ = synthetic(np.eye(3), n=3, outliers=0.0)
     with pytest.raises(InputError, match="at least 4"):
         estimate_between_cameras(x1, x2, cam, K)
+
+
+def test_batched_fits_equal_single_fits():
+    from hybridpoint.eval.estimate import fit_homographies, fit_rotation, fit_rotations
+
+    rng = np.random.default_rng(2)
+    r1 = rng.normal(size=(6, 4, 3))
+    r2 = rng.normal(size=(6, 4, 3))
+    H = fit_homographies(r1, r2)
+    Rb = fit_rotations(r1[:, :2], r2[:, :2])
+    for b in range(6):
+        np.testing.assert_allclose(H[b], fit_homography(r1[b], r2[b]), atol=1e-9)
+        np.testing.assert_allclose(Rb[b], fit_rotation(r1[b, :2], r2[b, :2]), atol=1e-9)
+
+
+def test_adaptive_bound_formula():
+    from hybridpoint.eval.estimate import ransac_iterations
+
+    # ceil(log(1 - p) / log(1 - w^s)), by hand: w = 0.5, s = 4, p = 0.999 -> 107.03 -> 108
+    assert ransac_iterations(0.5, 4, 0.999) == 108
+    assert ransac_iterations(0.9, 2, 0.99) == math.ceil(math.log(0.01) / math.log(1 - 0.81))
+    assert ransac_iterations(1.0, 4, 0.999) == 0 and ransac_iterations(0.0, 4, 0.999) > 1e18
+
+
+@pytest.mark.parametrize("model", ["homography", "rotation"])
+def test_vectorised_ransac_equals_a_sequential_loop(monkeypatch, model):
+    """Same hypotheses in the same order: the batched search must stop at the same draw
+    and keep the same model as a plain one-hypothesis-at-a-time RANSAC."""
+    from hybridpoint.eval import estimate as est
+
+    M = rotation([0.2, 1.0, 0.1], 35.0)
+    cam, K, x1, x2, _ = synthetic(M, n=120, outliers=0.6, seed=4)
+    rays, ok = cam.unproject(x1)
+    s = est.MIN_SAMPLES[model]
+    pool = np.random.default_rng(11).random((6000, len(x1))).argsort(1)[:, :s]  # distinct indices per row
+    drawn = []
+
+    def fake_draw(rng, n, size, count):
+        start = sum(len(d) for d in drawn)
+        drawn.append(pool[start : start + count])
+        return drawn[-1]
+
+    monkeypatch.setattr(est, "_draw_samples", fake_draw)
+    cfg = EstimateConfig(model=model, threshold_px=2.0, refinements=0)
+    res = est.estimate_from_rays(rays, x2, K, cfg)
+
+    # the reference: one hypothesis at a time, the textbook loop
+    r2 = np.concatenate([x2, np.ones((len(x2), 1))], 1) @ np.linalg.inv(K).T
+    r2 /= np.linalg.norm(r2, axis=1, keepdims=True)
+    fit = fit_homography if model == "homography" else est.fit_rotation
+    best, best_key, it, needed = None, (-1, math.inf), 0, math.inf
+    while it < min(needed, cfg.max_iterations):
+        idx = pool[it]
+        it += 1
+        Mh = fit(rays[idx], r2[idx])
+        err = est.reprojection_errors(Mh, rays, x2, K)
+        inl = err <= cfg.threshold_px
+        key = (int(inl.sum()), float(err[inl].mean()) if inl.any() else 0.0)
+        if key[0] > best_key[0] or (key[0] == best_key[0] and key[1] < best_key[1]):
+            best, best_key = Mh, key
+            w = key[0] / len(x2)
+            needed = 0 if w >= 1 else math.inf if w == 0 else math.ceil(math.log(1 - cfg.confidence) / math.log(1 - w**s))
+    assert res.iterations == it
+    np.testing.assert_allclose(res.matrix, best, atol=1e-9)
+    assert res.num_inliers == best_key[0]

@@ -104,3 +104,13 @@ def test_parse_K(tmp_path):
         parse_K(str(tmp_path / "bad.json"))
     with pytest.raises(InputError, match="valid intrinsics"):
         parse_K("-1,1,0,0")
+
+
+def test_stage_timings_and_fisheye_points_inside_the_circle(pair, tmp_path):
+    from hybridpoint.eval.matching import MatchConfig, match_images
+
+    t: dict = {}
+    res = match_images(pair / "fe.png", pair / "persp.png", pair / "camera.json", tmp_path, MatchConfig(method="sift"), timings=t)
+    assert set(t) == {"read", "load", "extract", "match", "estimate", "figure", "write"} and all(v >= 0 for v in t.values())
+    x1 = np.array(res["matches"])[:, :2]
+    assert CAM.unproject(x1)[1].all() and res["num_matches"] > 20

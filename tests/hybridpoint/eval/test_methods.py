@@ -104,3 +104,24 @@ def test_missing_checkpoint_is_input_error(tmp_path):
 def test_lightglue_missing_message():
     with pytest.raises(InputError, match="'lightglue' is not installed"):
         methods.build_method(methods.parse_methods("lg-superpoint")[0])
+
+
+def test_configure_torch_threads(monkeypatch):
+    import torch
+
+    from hybridpoint.eval.methods import configure_torch_threads
+
+    old = torch.get_num_threads()
+    try:
+        assert configure_torch_threads(1) == 1 and torch.get_num_threads() == 1
+        # OMP_NUM_THREADS set: auto leaves torch's own choice alone
+        torch.set_num_threads(2)
+        monkeypatch.setenv("OMP_NUM_THREADS", "2")
+        assert configure_torch_threads(0) == 2 and torch.get_num_threads() == 2
+        # auto on a machine whose load leaves nothing idle: one thread
+        monkeypatch.delenv("OMP_NUM_THREADS")
+        monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+        monkeypatch.setattr("os.getloadavg", lambda: (64.0, 64.0, 64.0))
+        assert configure_torch_threads(0) == 1 and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(old)

@@ -198,3 +198,25 @@ def test_top_k_ties_and_mask():
     s = np.array([0.5, 0.9, 0.5, 0.1, 0.9])
     assert list(metrics.top_k(s, 3)) == [1, 4, 0]
     assert list(metrics.top_k(s, 10, s < 0.6)) == [0, 2, 3]
+
+
+@pytest.mark.parametrize("nbytes", [32, 61])
+def test_hamming_word_popcount_against_opencv(nbytes):
+    # 61 bytes (AKAZE) is not a whole number of 64-bit words; chunk=7 crosses chunk edges
+    rng = np.random.default_rng(nbytes)
+    d1 = rng.integers(0, 256, (23, nbytes), dtype=np.uint8)
+    d2 = rng.integers(0, 256, (17, nbytes), dtype=np.uint8)
+    ref = np.array([[cv2.norm(a, b, cv2.NORM_HAMMING) for b in d2] for a in d1])
+    np.testing.assert_array_equal(matching._hamming_distances(d1, d2, chunk=7), ref)
+
+
+def test_repeatability_with_precomputed_nearest_matches_brute_force():
+    rng = np.random.default_rng(9)
+    a, b = rng.uniform(0, 20, (30, 2)), rng.uniform(0, 20, (12, 2))
+    near = metrics.nearest_distances(a, b)
+    for eps in (0.5, 2.0, 5.0):
+        rep_a = sum(any(math.dist(p, q) <= eps for q in b) for p in a)
+        rep_b = sum(any(math.dist(p, q) <= eps for p in a) for q in b)
+        expect = (rep_a + rep_b) / (len(a) + len(b))
+        assert metrics.repeatability(a, b, eps, near) == pytest.approx(expect)
+        assert metrics.repeatability(a, b, eps) == pytest.approx(expect)

@@ -126,3 +126,40 @@ def test_load_errors(tmp_path):
         HybridPoint("tiny").extract(np.zeros((8, 8, 3), np.uint8))
     with pytest.raises(InputError, match=r"\[0, 1\]"):
         HybridPoint("tiny").extract(np.full((8, 8), 255.0, np.float32))
+
+
+def test_inference_copy_folds_batch_norm_and_follows_weight_changes():
+    from hybridpoint.models.inference import fold_batch_norm
+
+    torch.manual_seed(1)
+    m = HybridPoint("tiny").eval()
+    with torch.no_grad():
+        for mod in m.modules():
+            if isinstance(mod, torch.nn.BatchNorm2d):
+                mod.running_mean.normal_(0, 0.2)
+                mod.running_var.uniform_(0.3, 2.0)
+                mod.weight.uniform_(0.5, 1.5)
+                mod.bias.normal_(0, 0.1)
+    x = torch.rand(2, 1, 32, 40)
+    import copy
+
+    folded = fold_batch_norm(copy.deepcopy(m.net))
+    assert not any(isinstance(mod, torch.nn.BatchNorm2d) for mod in folded.modules())
+    with torch.no_grad():
+        ref, got = m.net(x), folded(x)
+    for k in ("logits", "descriptors"):
+        torch.testing.assert_close(got[k], ref[k], rtol=1e-4, atol=1e-5)
+    img = _checkerboard(40, 48)
+    kw = dict(max_keypoints=None, nms_radius=0, threshold=0.0, border=0)
+    before = m.extract(img, **kw)[0]
+    with torch.no_grad():  # an in-place update, as an optimiser step does
+        m.net.detector.out.bias[:64] += torch.linspace(-2, 2, 64)
+    after = m.extract(img, **kw)[0]
+    with torch.no_grad():
+        prob = torch.softmax(m(torch.from_numpy(img.astype(np.float32) / 255)[None, None])["logits"], 1)[0, :64]
+    assert not np.allclose(before["scores"], after["scores"])
+    for (px, py), s in zip(after["keypoints"][:40].astype(int), after["scores"][:40]):
+        assert s == pytest.approx(float(prob[(py % 8) * 8 + px % 8, py // 8, px // 8]), rel=1e-4)
+    # the user's module itself is untouched: still has its batch norms, still contiguous
+    assert any(isinstance(mod, torch.nn.BatchNorm2d) for mod in m.net.modules())
+    assert all(p.is_contiguous() for p in m.net.parameters())

@@ -155,3 +155,18 @@ def test_dense_upsampling_equals_sparse_sampling_at_pixel_centres():
     pts = torch.stack([xs, ys], -1).reshape(1, -1, 2)
     sparse = sample_descriptors(coarse, pts)[0]
     torch.testing.assert_close(sparse, dense[0].flatten(1).T, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("shape,radius", [((2, 9, 13), 1), ((1, 5, 3), 4), ((1, 1, 7), 2), ((3, 17, 11), 4)])
+def test_separable_max_pool_against_window_loop(shape, radius):
+    from hybridpoint.models.postprocess import _max_pool
+
+    rng = np.random.default_rng(sum(shape) + radius)
+    s = rng.normal(size=shape).astype(np.float32)
+    got = _max_pool(torch.from_numpy(s), radius).numpy()
+    b, h, w = shape
+    for i in range(b):
+        for y in range(h):
+            for x in range(w):
+                win = s[i, max(0, y - radius) : y + radius + 1, max(0, x - radius) : x + radius + 1]
+                assert got[i, y, x] == win.max()
