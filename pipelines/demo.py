@@ -50,8 +50,9 @@ REPO = Path(__file__).resolve().parents[1]
 @click.option("--baseline/--no-baseline", default=False, show_default=True,
               help="Also train the perspective-only baseline (same recipe, pinhole images only) and evaluate it.")
 @click.option("--baseline-model", default="superpoint", show_default=True, help="Preset of the perspective-only baseline.")
+@click.option("--quick", is_flag=True, help="Smoke-test sizes (tiny images, a few steps): what the test suite runs.")
 def main(out: Path, cubemaps: Path, train_locs: str, test_locs: str, scale: int, rounds: int, model: str,
-         device: str, workers: int, baseline: bool, baseline_model: str) -> None:
+         device: str, workers: int, baseline: bool, baseline_model: str, quick: bool) -> None:
     """Run the demo pipeline (see the module docstring); --help lists the knobs.
 
     \b
@@ -60,6 +61,7 @@ def main(out: Path, cubemaps: Path, train_locs: str, test_locs: str, scale: int,
       python -m pipelines.demo --out runs/big --scale 4 --rounds 2
     """
     t0 = time.perf_counter()
+    q = sizes(scale, quick)
     out.mkdir(parents=True, exist_ok=True)
     log = out / "commands.jsonl"
     w = ["--workers", workers]
@@ -69,20 +71,20 @@ def main(out: Path, cubemaps: Path, train_locs: str, test_locs: str, scale: int,
 
     # 1-2: fisheye images and hybrid shard sets; train and test from different locations.
     fisheye = {}
-    for split, names, rotations in (("train", train_names, 16 * scale), ("test", test_names, 8)):
+    for split, names, rotations in (("train", train_names, q["rotations"]), ("test", test_names, q["test_rotations"])):
         cubes = steps.link_locations(cubemaps, names, out / "cubemaps" / split)
         fisheye[split] = steps.cubemap2fisheye(
-            cubes, out / f"fisheye-{split}", "--model", "equidistant", "--fov", 185, "--size", 640,
+            cubes, out / f"fisheye-{split}", "--model", "equidistant", "--fov", 185, "--size", q["fisheye_size"],
             "--rotations", rotations, "--max-tilt", 30, "--seed", 0 if split == "train" else 1, *w, log=log)
     hybrid_train = steps.shard_set("sample-perspectives", fisheye["train"], out / "hybrid-train",
-                                   "--k", 5, "--size", 320, "--seed", 0, *w, log=log)
+                                   "--k", 5, "--size", q["size"], "--seed", 0, *w, log=log)
     hybrid_test = steps.shard_set("sample-perspectives", fisheye["test"], out / "hybrid-test",
-                                  "--k", 5, "--size", 320, "--seed", 1, *w, log=log)
-    shapes = steps.shard_set("synthetic-shapes", None, out / "shapes", "--count", 2400 * scale, "--size", 160,
+                                  "--k", 5, "--size", q["size"], "--seed", 1, *w, log=log)
+    shapes = steps.shard_set("synthetic-shapes", None, out / "shapes", "--count", q["shapes"], "--size", q["shapes_size"],
                              "--seed", 0, *w, log=log)
 
     # 3-4: MagicPoint on shapes, Homographic Adaptation rounds, joint training.
-    ckpt = train_model(out, "", model, shapes, hybrid_train, scale, rounds, device, workers, log)
+    ckpt = train_model(out, "", model, shapes, hybrid_train, q, rounds, device, workers, log)
     methods = f"ours={ckpt},sift,orb,akaze,brisk"
 
     # The perspective-only stand-in for SuperPoint: the same recipe on pinhole images
@@ -90,16 +92,16 @@ def main(out: Path, cubemaps: Path, train_locs: str, test_locs: str, scale: int,
     if baseline:
         cubes = out / "cubemaps" / "train"
         persp_src = steps.cubemap2fisheye(
-            cubes, out / "persp-train-src", "--model", "pinhole", "--fov", 120, "--size", 640,
-            "--rotations", 16 * scale, "--max-tilt", 30, "--seed", 2, *w, log=log)
+            cubes, out / "persp-train-src", "--model", "pinhole", "--fov", 120, "--size", q["fisheye_size"],
+            "--rotations", q["rotations"], "--max-tilt", 30, "--seed", 2, *w, log=log)
         persp_train = steps.shard_set("sample-perspectives", persp_src, out / "persp-train", "--k", 5,
-                                      "--size", 320, "--seed", 2, "--config", REPO / "configs" / "perspective-only-views.toml",
+                                      "--size", q["size"], "--seed", 2, "--config", REPO / "configs" / "perspective-only-views.toml",
                                       *w, log=log)
-        base = train_model(out, "persp-", baseline_model, shapes, persp_train, scale, rounds, device, workers, log)
+        base = train_model(out, "persp-", baseline_model, shapes, persp_train, q, rounds, device, workers, log)
         methods += f",{baseline_model}-persp={base}"
 
     # 5-6: evaluation against the OpenCV baselines, contact sheets.
-    ev = steps.evaluate(hybrid_test, out / "eval", methods, "--device", device, log=log)
+    ev = steps.evaluate(hybrid_test, out / "eval", methods, "--device", device, *q["eval_args"], log=log)
     for s in (hybrid_train, shapes):
         sheet = out / f"{s.name}-sheet.png"
         if not steps.done(sheet, "contact sheet"):
@@ -112,22 +114,34 @@ def main(out: Path, cubemaps: Path, train_locs: str, test_locs: str, scale: int,
     print((ev / "report.md").read_text(encoding="utf-8").split("\n\n")[0] if (ev / "report.md").exists() else "")
 
 
-def train_model(out: Path, prefix: str, model: str, shapes: Path, hybrid: Path, scale: int, rounds: int,
+def sizes(scale: int, quick: bool) -> dict:
+    """Data sizes and steps: the demo's (times ``scale``), or a smoke test's."""
+    if quick:
+        return {"rotations": 2, "test_rotations": 1, "fisheye_size": 128, "size": 64, "shapes": 32, "shapes_size": 64,
+                "steps": (2, 2, 2), "train_args": ["--batch-size", 2, "--workers", 0],
+                "label_args": ["--num-homographies", 2], "eval_args": ["--figures", 1]}
+    return {"rotations": 16 * scale, "test_rotations": 8, "fisheye_size": 640, "size": 320, "shapes": 2400 * scale,
+            "shapes_size": 160, "steps": (300 * scale, 150 * scale, 200 * scale), "train_args": [],
+            "label_args": [], "eval_args": []}
+
+
+def train_model(out: Path, prefix: str, model: str, shapes: Path, hybrid: Path, q: dict, rounds: int,
                 device: str, workers: int, log: Path) -> Path:
     """MagicPoint on shapes, `rounds` of Homographic Adaptation on `hybrid`, then the joint stage."""
     cfg = REPO / "configs"
-    common = ["--model", model, "--device", device, "--workers", workers]
+    det_steps, round_steps, joint_steps = q["steps"]
+    common = ["--model", model, "--device", device, "--workers", workers, *q["train_args"]]
     ckpt = steps.train(out / f"{prefix}det0", "--shards", shapes, "--config", cfg / "demo-detector.toml",
-                       "--steps", 300 * scale, *common, log=log)
+                       "--steps", det_steps, *common, log=log)
     labels = None
     for r in range(1, rounds + 1):
         labels = steps.label(hybrid, ckpt, f"round{r}", "--config", cfg / "demo-adaptation.toml",
-                             "--device", device, log=log)
+                             "--device", device, *q["label_args"], log=log)
         if r < rounds:
             ckpt = steps.train(out / f"{prefix}det{r}", "--shards", hybrid, "--labels", labels, "--init", ckpt,
-                               "--config", cfg / "demo-detector.toml", "--steps", 150 * scale, *common, log=log)
+                               "--config", cfg / "demo-detector.toml", "--steps", round_steps, *common, log=log)
     return steps.train(out / f"{prefix}joint", "--shards", hybrid, "--labels", labels, "--init", ckpt,
-                       "--config", cfg / "demo-joint.toml", "--steps", 200 * scale, *common, log=log)
+                       "--config", cfg / "demo-joint.toml", "--steps", joint_steps, *common, log=log)
 
 
 if __name__ == "__main__":

@@ -24,12 +24,19 @@ ENTRY = {
 }
 
 
-def run(tool: str, *args, log: Path | None = None) -> None:
-    """Run ``tool args...``; a failure stops the pipeline with the tool's exit code."""
+def torchrun(nproc: int) -> list[str]:
+    """``torchrun --nproc_per_node N -m hybridpoint.train`` (same options as ``hybrid-train train``)."""
+    return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+            "-m", "hybridpoint.train"]
+
+
+def run(tool: str, *args, log: Path | None = None, argv: list[str] | None = None) -> None:
+    """Run ``tool args...`` (``argv`` replaces the tool's entry point); a failure stops the
+    pipeline with the tool's exit code."""
     args = [str(a) for a in args]
     print(f"\n$ {tool} {shlex.join(args)}", flush=True)
     t0 = time.perf_counter()
-    rc = subprocess.call(ENTRY[tool] + args)
+    rc = subprocess.call((argv or ENTRY[tool]) + args)
     if rc != 0:
         print(f"pipeline: '{tool} {args[0] if args else ''}' failed with exit code {rc}", file=sys.stderr)
         sys.exit(rc)
@@ -58,9 +65,9 @@ def link_locations(src: Path, names: list[str], dst: Path) -> Path:
     return dst
 
 
-def cubemap2fisheye(cubes: Path, out: Path, *opts, log=None) -> Path:
+def cubemap2fisheye(cubes: Path, out: Path, *opts, layout: str = "faces", log=None) -> Path:
     if not done(out / "manifest.jsonl", "fisheye folder"):
-        run("hybrid-datagen", "cubemap2fisheye", cubes, out, "--layout", "faces", *opts, log=log)
+        run("hybrid-datagen", "cubemap2fisheye", cubes, out, "--layout", layout, *opts, log=log)
     return out
 
 
@@ -71,13 +78,19 @@ def shard_set(cmd: str, inp: Path | None, out: Path, *opts, log=None) -> Path:
     return out
 
 
-def train(out: Path, *opts, log=None) -> Path:
+def train(out: Path, *opts, log=None, nproc: int = 1) -> Path:
+    """A training run; resumed from its checkpoint if an earlier pipeline run stopped in it.
+    ``nproc`` > 1 runs it under torchrun (DDP)."""
     ckpt = out / "checkpoint.pt"
     final = out / "final.json"
     if done(final, "training run"):
         return ckpt
     resume = ["--resume"] if ckpt.exists() else []
-    run("hybrid-train", "train", "--out", out, *(resume or opts), log=log)
+    if nproc > 1:
+        run(f"torchrun --nproc_per_node {nproc} -m hybridpoint.train", "--out", out, *(resume or opts),
+            log=log, argv=torchrun(nproc))
+    else:
+        run("hybrid-train", "train", "--out", out, *(resume or opts), log=log)
     final.write_text(json.dumps({"checkpoint": str(ckpt)}) + "\n")
     return ckpt
 

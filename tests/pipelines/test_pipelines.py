@@ -1,0 +1,109 @@
+"""End-to-end recipes at smoke-test size: every command chained, outputs checked.
+
+These run the real commands in subprocesses (as a user would), so they prove the
+pieces fit together on a fresh clone: data generation -> shards -> training ->
+pseudo-labels -> joint training -> evaluation against the OpenCV baselines.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from hybridpoint.shards import verify_set
+
+REPO = Path(__file__).resolve().parents[2]
+CUBES = REPO / "data" / "cubemaps"
+METRICS = {"pairs", "rep@3", "rep@5", "mms@3", "mms@5", "precision@3", "precision@5", "matches"}
+
+
+def _run(args, cwd):
+    r = subprocess.run([sys.executable, "-m", *args], cwd=cwd, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return r
+
+
+def _check_results(path: Path, methods: set[str]) -> dict:
+    res = json.loads(path.read_text())
+    assert set(res["methods"]) == methods
+    for m, groups in res["methods"].items():
+        assert METRICS <= set(groups["all"]), m
+        assert groups["all"]["pairs"] > 0
+    # SIFT finds correct matches even on these 64x64 smoke-test views (ORB and AKAZE
+    # need larger images: their patch borders leave almost nothing at this size)
+    assert res["methods"]["sift"]["all"]["matches"] > 0 and res["methods"]["sift"]["all"]["mms@5"] > 0
+    return res
+
+
+def test_demo_quick_runs_every_step_and_resumes(tmp_path):
+    out = tmp_path / "demo"
+    _run(["pipelines.demo", "--out", str(out), "--quick", "--baseline", "--baseline-model", "tiny",
+          "--workers", "1", "--device", "cpu"], REPO)
+    for s in ("hybrid-train", "hybrid-test", "shapes", "persp-train"):
+        assert verify_set(out / s) == [], s
+    res = _check_results(out / "eval" / "results.json", {"ours", "sift", "orb", "akaze", "brisk", "tiny-persp"})
+    assert res["methods"]["ours"]["all"]["pairs"] == 5  # 1 test fisheye image x 5 views
+    assert (out / "eval" / "report.md").read_text().count("| ours") >= 1
+    # the train and test sets come from different cube-map locations
+    tr = [json.loads(l)["source"] for l in (out / "fisheye-train" / "manifest.jsonl").read_text().splitlines()]
+    te = [json.loads(l)["source"] for l in (out / "fisheye-test" / "manifest.jsonl").read_text().splitlines()]
+    assert tr and te and not set(tr) & set(te)
+    # a second run finds every step complete and changes nothing
+    before = (out / "eval" / "results.json").read_bytes()
+    r = _run(["pipelines.demo", "--out", str(out), "--quick", "--baseline", "--baseline-model", "tiny",
+              "--workers", "1", "--device", "cpu"], REPO)
+    assert "hybrid-train train" not in r.stdout and "skipped" in r.stdout
+    assert (out / "eval" / "results.json").read_bytes() == before
+
+
+def _g2d_tree(root: Path, names: list[str]) -> Path:
+    """A G2D dataset folder: per location six 16:9 screenshots whose centre squares are the
+    cube faces (F at yaw psi, L psi+90, B psi+180, R psi+270, U/D pitch +-90), and the pose list."""
+    ds = root / "dataset"
+    (ds / "images").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    rows, idx = [], 0
+    for li, name in enumerate(names):
+        psi = 30.0 * li
+        for face, pitch, yaw in (("F", 0, psi), ("L", 0, psi + 90), ("B", 0, psi + 180), ("R", 0, psi + 270),
+                                 ("U", 90, psi), ("D", -90, psi)):
+            f = cv2.imread(str(CUBES / name / f"{face}.png"))
+            h = f.shape[0]
+            shot = rng.integers(0, 255, (h, h * 16 // 9, 3), dtype=np.uint8)
+            x0 = (shot.shape[1] - h) // 2
+            shot[:, x0:x0 + h] = f
+            cv2.imwrite(str(ds / "images" / f"{idx}.jpg"), shot, [cv2.IMWRITE_JPEG_QUALITY, 95])
+            rows.append(f"{idx}.jpg {10.0 * li:.3f} 5.000 1.000 {pitch:.3f} 0.000 {yaw % 360:.3f}")
+            idx += 1
+    (ds / "6dpose_list.txt").write_text("\n".join(rows) + "\n")
+    return ds
+
+
+def test_paper_recipe_quick_from_g2d_captures(tmp_path):
+    ds = _g2d_tree(tmp_path / "g2d", ["hall", "konzerthaus", "nightlights", "park"])
+    out = tmp_path / "paper"
+    _run(["pipelines.paper", "--out", str(out), "--g2d", str(ds), "--quick", "--workers", "1", "--device", "cpu"], REPO)
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary["reports"]) == ["gtav-g2d-test"]
+    for s in ("gtav-g2d-train", "gtav-g2d-test", "gtav-g2d-images", "shapes"):
+        assert verify_set(out / s) == [], s
+    _check_results(out / "eval-gtav-g2d-test" / "results.json", {"ours", "sift", "orb", "akaze", "brisk"})
+    # both Homographic Adaptation rounds ran on the perspective captures, then the joint stage
+    for run in ("det0", "det1", "det2", "joint"):
+        assert (out / run / "checkpoint.pt").is_file(), run
+    assert json.loads((out / "joint" / "config.json").read_text())["stage"] == "joint"
+
+
+def test_pipelines_refuse_bad_input(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "pipelines.paper", "--out", str(tmp_path / "x")], cwd=REPO,
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "give at least one source" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "pipelines.demo", "--out", str(tmp_path / "y"), "--train", "hall",
+                        "--test", "hall"], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 2 and "share locations" in r.stderr
