@@ -701,6 +701,9 @@ def cubemap2fisheye(root: str | Path, out_dir: str | Path, camera: CameraModel, 
                 for e in pool.imap(_worker_location, locs, chunksize=1):
                     entries += e
                     bar.update(len(e))
+    from .provenance import read_sources, write_sources
+
+    write_sources(out, read_sources(root if root.is_dir() else root.parent))
     write_text_atomic(out / "manifest.jsonl", "".join(json.dumps(e, sort_keys=True) + "\n" for e in entries))
     return out
 

@@ -75,6 +75,12 @@ import numpy as np
 
 from hybridpoint.io import InputError, atomic_path, png_size, read_json, write_json_atomic, write_text_atomic
 
+from .provenance import write_sources
+
+# recorded in every output folder's sources.json, so the shards' data cards carry the licence
+KITTI360_SOURCE = {"name": "KITTI-360 (Liao, Xie, Geiger 2021)", "licence": "CC BY-NC-SA 3.0",
+                   "url": "https://www.cvlibs.net/datasets/kitti-360/"}
+
 FISHEYE_CAMERAS = ("image_02", "image_03")
 _IMAGE_RE = re.compile(r"^(\d{10})\.png$")
 
@@ -469,6 +475,7 @@ def _write_folder(folder: Path, items: list[tuple[Location, str]], camera_json: 
         lines.append(json.dumps(_manifest_line(loc, cam, split), sort_keys=True))
     if camera_json is not None:
         write_json_atomic(folder / "camera.json", camera_json)
+    write_sources(folder, [KITTI360_SOURCE])
     write_text_atomic(folder / "manifest.jsonl", "".join(l + "\n" for l in lines))
     return linked
 

@@ -28,6 +28,8 @@ from hybridpoint.geometry.cameras import CameraModel, camera_from_dict, camera_f
 from hybridpoint.geometry.homography import HomographyConfig, difficulty_group, sample_view_table, view_axis_angle_deg
 from hybridpoint.io import InputError, image_size, read_image
 
+from .provenance import card_facts
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 
@@ -446,7 +448,7 @@ def make_hybrid_set(input_dir: str | Path, out_dir: str | Path, cfg: Perspective
                         "test_fraction": cfg.test_fraction, "locations": len({e.source for e in entries})},
              "notes": "source/group: difficulty by the largest angle between a view's principal ray and the "
                       f"fisheye axis (edges {list(cfg.homography.group_edges_deg)} degrees).",
-             **(facts or {})}
+             **card_facts(input_dir), **(facts or {})}
     sampler = HybridSampler(str(input_dir), tuple(entries), camera.to_json(), cfg)
     return generate_set(out_dir, "hybrid", len(entries), sampler, config, samples_per_shard, workers,
                         shard_index, num_shards, desc="fisheye images", card_writer=_card_writer(), card_facts=facts)
@@ -465,7 +467,7 @@ def make_images_set(input_dir: str | Path, out_dir: str | Path, cfg: ImagesConfi
     config = {"generator": "pack-images", "images": to_dict(cfg), "input": {"folder": input_dir.name, "files": len(files), "listing_sha256": listing}}
     return generate_set(out_dir, "images", len(files), ImageSampler(str(input_dir), tuple(files), cfg), config,
                         samples_per_shard, workers, shard_index, num_shards, desc="images",
-                        card_writer=_card_writer(), card_facts={"name": f"{input_dir.name} images", **(facts or {})})
+                        card_writer=_card_writer(), card_facts={"name": f"{input_dir.name} images", **card_facts(input_dir), **(facts or {})})
 
 
 def make_pairs_set(pairs_file: str | Path, out_dir: str | Path, cfg: PairsConfig, samples_per_shard: int = 256,

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -62,6 +63,8 @@ def link_locations(src: Path, names: list[str], dst: Path) -> Path:
         link = dst / name
         if not link.exists():
             os.symlink((src / name).resolve(), link)
+    if (src / "sources.json").is_file() and not (dst / "sources.json").exists():
+        shutil.copyfile(src / "sources.json", dst / "sources.json")  # provenance for the data cards
     return dst
 
 

@@ -249,6 +249,10 @@ def test_output_folders_are_ready_for_sample_perspectives(tree, tmp_path):
     assert {(m["sequence"], m["frame"]) for m in persp} == fe
     assert len(list_images(out / "perspective" / "train")) == len(persp)
     assert not (out / "perspective" / "train" / "camera.json").exists()
+    # every output folder records KITTI-360's licence for the data cards downstream
+    for folder in ("image_02/train", "perspective/train"):
+        (src,) = json.loads((out / folder / "sources.json").read_text())
+        assert src["licence"] == "CC BY-NC-SA 3.0"
 
 
 def test_stride_sampling_keeps_unposed_frames(tree, tmp_path):
