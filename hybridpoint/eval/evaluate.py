@@ -68,15 +68,9 @@ def axis_group(K, H, edges) -> str | None:
     """
     if not edges:
         return None
-    from ..geometry.homography import view_axis_angle_deg
+    from ..geometry.homography import difficulty_group, view_axis_angle_deg
 
-    a = float(view_axis_angle_deg(K, H))
-    if a < edges[0]:
-        return f"view<{edges[0]:g}"
-    for lo, hi in zip(edges, edges[1:]):
-        if a < hi:
-            return f"view {lo:g}-{hi:g}"
-    return f"view>{edges[-1]:g}"
+    return difficulty_group(float(view_axis_angle_deg(K, H)), edges, prefix="view")
 
 
 def _gray(image: np.ndarray) -> np.ndarray:

@@ -223,17 +223,21 @@ def view_axis_angle_deg(K, H) -> np.ndarray:
     return np.degrees(np.arctan2(np.linalg.norm(r[..., :2], axis=-1), r[..., 2]))
 
 
-def difficulty_group(angle_deg: float, edges=(30.0, 60.0)) -> str:
-    """Group label of a view axis angle: edges (30, 60) -> "axis<30", "30-60", ">60"."""
+def difficulty_group(angle_deg: float, edges=(30.0, 60.0), prefix: str = "axis") -> str:
+    """Group label of a view axis angle: edges (30, 60) -> "axis<30", "axis 30-60", "axis>60".
+
+    Data generation labels a fisheye image by its views' largest angle (prefix "axis");
+    evaluation labels each view (prefix "view").
+    """
     edges = list(edges)
     if not edges:
         return "all"
     if angle_deg < edges[0]:
-        return f"axis<{edges[0]:g}"
+        return f"{prefix}<{edges[0]:g}"
     for lo, hi in zip(edges, edges[1:]):
         if angle_deg < hi:
-            return f"{lo:g}-{hi:g}"
-    return f">{edges[-1]:g}"
+            return f"{prefix} {lo:g}-{hi:g}"
+    return f"{prefix}>{edges[-1]:g}"
 
 
 # -- rejection sampling ---------------------------------------------------------------

@@ -62,7 +62,7 @@ def test_axis_angle_closed_form():
     # a rotated pinhole camera looks theta off the axis
     assert hg.view_axis_angle_deg(K, rot_y(70.0)) == pytest.approx(70.0, abs=1e-9)
     assert hg.view_axis_angle_deg(K, rot_y(-120.0)) == pytest.approx(120.0, abs=1e-9)
-    assert [hg.difficulty_group(v) for v in (0, 29.9, 30, 59.9, 60, 95)] == ["axis<30", "axis<30", "30-60", "30-60", ">60", ">60"]
+    assert [hg.difficulty_group(v) for v in (0, 29.9, 30, 59.9, 60, 95)] == ["axis<30", "axis<30", "axis 30-60", "axis 30-60", "axis>60", "axis>60"]
 
 
 def test_identity_view_is_the_pinhole_projection():
@@ -201,7 +201,7 @@ def test_default_ranges_reach_far_off_axis():
     rng = np.random.default_rng(2)
     cfg = hg.HomographyConfig(size=(32, 32))
     groups = {hg.difficulty_group(float(hg.view_axis_angle_deg(*hg.sample_view(rng, cam, cfg)[:2]))) for _ in range(60)}
-    assert groups == {"axis<30", "30-60", ">60"}
+    assert groups == {"axis<30", "axis 30-60", "axis>60"}
 
 
 def test_pinhole_K_fov():
