@@ -40,7 +40,7 @@ def evaluate_cmd(set_dir, methods, checkpoint, out_dir, config_file, eps, max_fi
 
     \b
     Example:
-      hybrid-eval runs/hybrid-test --methods ours,sift,orb,akaze,brisk --checkpoint runs/train/last.pt --out runs/eval
+      hybrid-eval runs/hybrid-test --methods ours,sift,orb,akaze,brisk --checkpoint runs/demo/joint/checkpoint.pt --out runs/eval
       hybrid-eval runs/pairs --methods ours=runs/a.pt,superpoint-persp=runs/sp.pt,sift --out runs/eval-real
     """
     import dataclasses

@@ -28,8 +28,8 @@ def match_cmd(fisheye, perspective, camera_path, checkpoint, method, perspective
 
     \b
     Example:
-      hybrid-match fe.png persp.png --camera camera.json --checkpoint runs/train/last.pt --out runs/match
-      hybrid-match fe.png persp.png --camera calib_results.txt --checkpoint last.pt \\
+      hybrid-match fe.png persp.png --camera camera.json --checkpoint runs/demo/joint/checkpoint.pt --out runs/match
+      hybrid-match fe.png persp.png --camera calib_results.txt --checkpoint runs/demo/joint/checkpoint.pt \\
           --perspective-K 500,500,319.5,239.5 --estimate --model rotation --out runs/match
     """
     from ..eval.estimate import EstimateConfig
