@@ -11,6 +11,7 @@ budget because the budget is applied after restricting to the shared region.
 
 from __future__ import annotations
 
+import abc
 import hashlib
 import importlib.util
 import json
@@ -50,21 +51,22 @@ def sort_by_score(kp: np.ndarray, scores: np.ndarray, desc: np.ndarray, cap: int
     )
 
 
-class Method:
+class Method(abc.ABC):
     """Base class. ``name`` labels results; ``binary`` says how descriptors compare."""
 
     name: str = ""
     binary: bool = False
 
+    @abc.abstractmethod
     def extract(self, image: np.ndarray) -> Features:
-        raise NotImplementedError
+        """Keypoints, scores and descriptors of one uint8 (H, W) image, sorted by score."""
 
     def extract_batch(self, images: list[np.ndarray]) -> list[Features]:
         return [self.extract(im) for im in images]
 
+    @abc.abstractmethod
     def describe(self) -> dict:
         """What identifies this method's output (for cache keys and results.json)."""
-        raise NotImplementedError
 
     def digest(self) -> str:
         return hashlib.sha256(json.dumps(self.describe(), sort_keys=True).encode()).hexdigest()[:16]

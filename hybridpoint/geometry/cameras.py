@@ -24,6 +24,7 @@ Helpers: ``camera.max_fov_deg()``, :func:`fov_limit_deg`, :func:`fisheye_like`.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import json
 import math
@@ -89,7 +90,7 @@ def _first_nonpositive(values: np.ndarray, grid: np.ndarray, default: float) -> 
 
 
 @dataclass(frozen=True)
-class CameraModel:
+class CameraModel(abc.ABC):
     """Base class. Subclasses are frozen dataclasses whose fields are the JSON keys."""
 
     model: ClassVar[str] = ""
@@ -97,25 +98,25 @@ class CameraModel:
     height: int
 
     # -- to implement ---------------------------------------------------------
+    @abc.abstractmethod
     def _project(self, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """rays (..., 3) unit -> (pixels (..., 2), in_domain (...,)); no image-bounds check."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _unproject(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """pixels (..., 2) -> (unit rays (..., 3), in_domain (...,)); no image-bounds check."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _resized_params(self, sx: float, sy: float) -> dict:
         """Parameters (without width/height) for the image resized by (sx, sy)."""
-        raise NotImplementedError
 
     def _validate(self) -> None:
         pass
 
     @classmethod
+    @abc.abstractmethod
     def _limit_deg(cls, params: dict) -> float:
         """Widest full FOV (degrees) the model supports with ``params`` (fov_deg ignored)."""
-        raise NotImplementedError
 
     # -- public API -------------------------------------------------------------
     def __post_init__(self):
@@ -314,11 +315,13 @@ class _RadialFisheye(CameraModel):
     def _limit_deg(cls, params):
         return cls._fov_limit
 
+    @abc.abstractmethod
     def _r(self, theta):
-        raise NotImplementedError
+        """Image-plane radius at unit focal length of a ray theta off the axis."""
 
+    @abc.abstractmethod
     def _theta(self, r):
-        raise NotImplementedError
+        """Inverse of ``_r``: (theta, valid) for radius r."""
 
     def _project(self, rays):
         theta = _theta_of(rays)
