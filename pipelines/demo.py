@@ -97,7 +97,9 @@ def main(out: Path, cubemaps: Path, train_locs: str, test_locs: str, scale: int,
         persp_train = steps.shard_set("sample-perspectives", persp_src, out / "persp-train", "--k", 5,
                                       "--size", q["size"], "--seed", 2, "--config", REPO / "configs" / "perspective-only-views.toml",
                                       *w, log=log)
-        base = train_model(out, "persp-", baseline_model, shapes, persp_train, q, rounds, device, workers, log)
+        # MagicPoint sees shapes only, so with the same preset its run would repeat det0 bit for bit: reuse it
+        det0 = out / "det0" / "checkpoint.pt" if baseline_model == model else None
+        base = train_model(out, "persp-", baseline_model, shapes, persp_train, q, rounds, device, workers, log, det0)
         methods += f",{baseline_model}-persp={base}"
 
     # 5-6: evaluation against the OpenCV baselines, contact sheets.
@@ -120,19 +122,22 @@ def sizes(scale: int, quick: bool) -> dict:
         return {"rotations": 2, "test_rotations": 1, "fisheye_size": 128, "size": 64, "shapes": 32, "shapes_size": 64,
                 "steps": (2, 2, 2), "train_args": ["--batch-size", 2, "--workers", 0],
                 "label_args": ["--num-homographies", 2], "eval_args": ["--figures", 1]}
-    return {"rotations": 16 * scale, "test_rotations": 8, "fisheye_size": 640, "size": 320, "shapes": 2400 * scale,
-            "shapes_size": 160, "steps": (300 * scale, 150 * scale, 200 * scale), "train_args": [],
+    # MagicPoint needs about 1000 steps of batch 8 before it fires on real images at the
+    # labelling threshold (0.015); fewer give empty pseudo-labels.
+    return {"rotations": 16 * scale, "test_rotations": 8, "fisheye_size": 640, "size": 320, "shapes": 4000 * scale,
+            "shapes_size": 160, "steps": (1200 * scale, 300 * scale, 400 * scale), "train_args": [],
             "label_args": [], "eval_args": []}
 
 
 def train_model(out: Path, prefix: str, model: str, shapes: Path, hybrid: Path, q: dict, rounds: int,
-                device: str, workers: int, log: Path) -> Path:
-    """MagicPoint on shapes, `rounds` of Homographic Adaptation on `hybrid`, then the joint stage."""
+                device: str, workers: int, log: Path, det0: Path | None = None) -> Path:
+    """MagicPoint on shapes (or the given ``det0``), `rounds` of Homographic Adaptation on
+    `hybrid`, then the joint stage."""
     cfg = REPO / "configs"
     det_steps, round_steps, joint_steps = q["steps"]
     common = ["--model", model, "--device", device, "--workers", workers, *q["train_args"]]
-    ckpt = steps.train(out / f"{prefix}det0", "--shards", shapes, "--config", cfg / "demo-detector.toml",
-                       "--steps", det_steps, *common, log=log)
+    ckpt = det0 or steps.train(out / f"{prefix}det0", "--shards", shapes, "--config", cfg / "demo-detector.toml",
+                               "--steps", det_steps, *common, log=log)
     labels = None
     for r in range(1, rounds + 1):
         labels = steps.label(hybrid, ckpt, f"round{r}", "--config", cfg / "demo-adaptation.toml",

@@ -43,11 +43,11 @@ def _check_results(path: Path, methods: set[str]) -> dict:
 
 def test_demo_quick_runs_every_step_and_resumes(tmp_path):
     out = tmp_path / "demo"
-    _run(["pipelines.demo", "--out", str(out), "--quick", "--baseline", "--baseline-model", "tiny",
+    _run(["pipelines.demo", "--out", str(out), "--quick", "--baseline",
           "--workers", "1", "--device", "cpu"], REPO)
     for s in ("hybrid-train", "hybrid-test", "shapes", "persp-train"):
         assert verify_set(out / s) == [], s
-    res = _check_results(out / "eval" / "results.json", {"ours", "sift", "orb", "akaze", "brisk", "tiny-persp"})
+    res = _check_results(out / "eval" / "results.json", {"ours", "sift", "orb", "akaze", "brisk", "superpoint-persp"})
     assert res["methods"]["ours"]["all"]["pairs"] == 5  # 1 test fisheye image x 5 views
     assert (out / "eval" / "report.md").read_text().count("| ours") >= 1
     # the train and test sets come from different cube-map locations
@@ -56,7 +56,7 @@ def test_demo_quick_runs_every_step_and_resumes(tmp_path):
     assert tr and te and not set(tr) & set(te)
     # a second run finds every step complete and changes nothing
     before = (out / "eval" / "results.json").read_bytes()
-    r = _run(["pipelines.demo", "--out", str(out), "--quick", "--baseline", "--baseline-model", "tiny",
+    r = _run(["pipelines.demo", "--out", str(out), "--quick", "--baseline",
               "--workers", "1", "--device", "cpu"], REPO)
     assert "hybrid-train train" not in r.stdout and "skipped" in r.stdout
     assert (out / "eval" / "results.json").read_bytes() == before
