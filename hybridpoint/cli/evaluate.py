@@ -29,7 +29,7 @@ def _floats(text: str | None, name: str):
 @click.option("--max-perspective", type=int, default=None, help="Perspective keypoint budget in the shared region. [300]")
 @click.option("--figures", type=int, default=None, help="Number of pairs drawn as match figures. [4]")
 @click.option("--limit", type=int, default=None, help="Evaluate only the first N samples (0 = all).")
-@click.option("--device", default=None, help="Torch device for learned methods (default: cuda if available).")
+@click.option("--device", default=None, help="Torch device for learned methods: auto (cuda if available; the default), cpu, cuda, cuda:1 ...")
 @click.option("--batch-size", type=int, default=None, help="Images per forward pass of learned methods. [8]")
 @click.option("--threads", type=int, default=0, show_default=True, help="Torch CPU threads for learned methods; 0 = auto (idle CPUs by load average, or OMP_NUM_THREADS).")
 def evaluate_cmd(set_dir, methods, checkpoint, out_dir, config_file, eps, max_fisheye, max_perspective, figures, limit, device, batch_size, threads):

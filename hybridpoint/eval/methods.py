@@ -38,7 +38,19 @@ class MethodConfig:
     nms_radius: int = 4  # ours: NMS radius in pixels (SuperPoint's default)
     threshold: float = 0.015  # ours: detection threshold on the heatmap (SuperPoint's default)
     batch_size: int = 8  # ours: images per forward pass
-    device: str = ""  # ours: torch device; "" = cuda if available else cpu
+    device: str = ""  # learned methods: torch device ("cuda:1", "cpu"); "" or "auto" = cuda if available else cpu
+
+
+def torch_device(name: str):
+    """``""`` or ``"auto"``: cuda if available, else cpu; anything else as torch spells it."""
+    import torch
+
+    if name in ("", "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        return torch.device(name)
+    except RuntimeError:
+        raise InputError(f"--device: unknown torch device {name!r}") from None
 
 
 def sort_by_score(kp: np.ndarray, scores: np.ndarray, desc: np.ndarray, cap: int) -> Features:
@@ -163,8 +175,7 @@ class HybridPointMethod(Method):
         if not self.checkpoint.is_file():
             raise InputError(f"{checkpoint}: checkpoint not found (method {name})")
         self._sha = sha256_file(self.checkpoint)
-        device = self.cfg.device or None
-        self.model = HybridPoint.load(self.checkpoint, device=device)
+        self.model = HybridPoint.load(self.checkpoint, device=torch_device(self.cfg.device))
 
     def extract(self, image: np.ndarray) -> Features:
         return self.extract_batch([image])[0]
@@ -246,9 +257,7 @@ class LightGlueExtractor(Method):
             self.model = cls(max_num_keypoints=self.cfg.max_keypoints).eval()
         except Exception as e:  # weights missing and no network, mostly
             raise InputError(f"method {name}: lightglue could not load its weights ({type(e).__name__}: {e})") from None
-        import torch
-
-        self.device = torch.device(self.cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.device = torch_device(self.cfg.device)
         self.model.to(self.device)
 
     def extract(self, image: np.ndarray) -> Features:

@@ -44,7 +44,7 @@ def _check_results(path: Path, methods: set[str]) -> dict:
 def test_demo_quick_runs_every_step_and_resumes(tmp_path):
     out = tmp_path / "demo"
     _run(["pipelines.demo", "--out", str(out), "--quick", "--baseline",
-          "--workers", "1", "--device", "cpu"], REPO)
+          "--workers", "1"], REPO)
     for s in ("hybrid-train", "hybrid-test", "shapes", "persp-train"):
         assert verify_set(out / s) == [], s
     res = _check_results(out / "eval" / "results.json", {"ours", "sift", "orb", "akaze", "brisk", "superpoint-persp"})
@@ -57,7 +57,7 @@ def test_demo_quick_runs_every_step_and_resumes(tmp_path):
     # a second run finds every step complete and changes nothing
     before = (out / "eval" / "results.json").read_bytes()
     r = _run(["pipelines.demo", "--out", str(out), "--quick", "--baseline",
-              "--workers", "1", "--device", "cpu"], REPO)
+              "--workers", "1"], REPO)
     assert "hybrid-train train" not in r.stdout and "skipped" in r.stdout
     assert (out / "eval" / "results.json").read_bytes() == before
 
@@ -88,7 +88,7 @@ def _g2d_tree(root: Path, names: list[str]) -> Path:
 def test_paper_recipe_quick_from_g2d_captures(tmp_path):
     ds = _g2d_tree(tmp_path / "g2d", ["hall", "konzerthaus", "nightlights", "park"])
     out = tmp_path / "paper"
-    _run(["pipelines.paper", "--out", str(out), "--g2d", str(ds), "--quick", "--workers", "1", "--device", "cpu"], REPO)
+    _run(["pipelines.paper", "--out", str(out), "--g2d", str(ds), "--quick", "--workers", "1"], REPO)
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["reports"]) == ["gtav-g2d-test"]
     for s in ("gtav-g2d-train", "gtav-g2d-test", "gtav-g2d-images", "shapes"):

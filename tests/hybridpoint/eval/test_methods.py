@@ -125,3 +125,16 @@ def test_configure_torch_threads(monkeypatch):
         assert configure_torch_threads(0) == 1 and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(old)
+
+
+def test_device_names_auto_and_bad():
+    import torch
+
+    from hybridpoint.eval.methods import torch_device
+    from hybridpoint.io import InputError
+
+    want = "cuda" if torch.cuda.is_available() else "cpu"
+    assert torch_device("").type == want and torch_device("auto").type == want
+    assert torch_device("cpu") == torch.device("cpu")
+    with pytest.raises(InputError, match="--device"):
+        torch_device("gpu0")
