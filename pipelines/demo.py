@@ -113,7 +113,8 @@ def main(out: Path, cubemaps: Path, train_locs: str, test_locs: str, scale: int,
                "seconds": round(time.perf_counter() - t0, 1)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"\nDone in {summary['seconds']} s. Report: {ev / 'report.md'}")
-    print((ev / "report.md").read_text(encoding="utf-8").split("\n\n")[0] if (ev / "report.md").exists() else "")
+    report = (ev / "report.md").read_text(encoding="utf-8")
+    print(report[report.find("| Method"):].split("\n\n")[0])  # the first table: all pairs
 
 
 def sizes(scale: int, quick: bool) -> dict:
