@@ -155,6 +155,19 @@ class ViewCamera(CameraModel):
         q = np.concatenate([pixels, np.ones(pixels.shape[:-1] + (1,))], -1) @ np.linalg.inv(M).T
         return normalize(q), np.ones(pixels.shape[:-1], bool)
 
+    def _project(self, rays):
+        q = rays @ np.array(self.m).reshape(3, 3).T
+        front = q[..., 2] > 0
+        return q[..., :2] / np.where(front, q[..., 2], 1.0)[..., None], front
+
+    def _resized_params(self, sx, sy):
+        S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
+        return {"m": tuple((S @ np.array(self.m).reshape(3, 3)).ravel())}
+
+    @classmethod
+    def _limit_deg(cls, params):
+        return 180.0
+
 
 def test_sampled_views_match_the_cube_map(hybrid_set, shared_dir):
     # stored views against the cube map rendered directly through each view's rays

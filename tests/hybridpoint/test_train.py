@@ -248,8 +248,11 @@ def test_every_shipped_config_loads(repo_dir):
 
     paths = sorted((repo_dir / "configs").glob("*.toml"))
     assert len(paths) >= 5
+    from datagen.perspectives import PerspectivesConfig
+
     for p in paths:
-        cfg = from_file(AdaptationConfig() if "adaptation" in p.name else TrainConfig(), p)
+        base = AdaptationConfig() if "adaptation" in p.name else PerspectivesConfig() if "views" in p.name else TrainConfig()
+        cfg = from_file(base, p)
         if "paper" in p.name and isinstance(cfg, TrainConfig):
             assert cfg.optim.lr == 1e-3 and cfg.loss.gamma == 0.001 and cfg.loss.tau == 0.15
         if p.name == "paper-adaptation.toml":
