@@ -8,18 +8,14 @@ import math
 import cv2
 import numpy as np
 import pytest
+from helpers import datagen_exit
 
-from datagen.cli import main
 from datagen.inspect import GAP, PALETTE, hybrid_row
 from hybridpoint.geometry import homography as hg
 from hybridpoint.geometry.cameras import fisheye_like, save_camera
 from hybridpoint.shards import generate_set
 
 
-def run(args) -> int:
-    with pytest.raises(SystemExit) as e:
-        main([str(a) for a in args])
-    return e.value.code
 
 
 def test_outline_lies_where_the_view_border_maps():
@@ -59,8 +55,8 @@ def test_inspect_cli_all_kinds(tmp_path):
     for i in range(3):
         cv2.imwrite(str(fe / f"im{i}.png"), cv2.GaussianBlur(rng.integers(0, 255, (96, 96), dtype=np.uint8), (5, 5), 2))
     (fe / "manifest.jsonl").write_text("".join(json.dumps({"image": f"im{i}.png", "source": f"loc{i}"}) + "\n" for i in range(3)))
-    assert run(["sample-perspectives", fe, tmp_path / "h", "--k", 3, "--size", 48]) == 0
-    assert run(["inspect", tmp_path / "h", "--out", tmp_path / "h.png", "--n", 2]) == 0
+    assert datagen_exit("sample-perspectives", fe, tmp_path / "h", "--k", 3, "--size", 48) == 0
+    assert datagen_exit("inspect", tmp_path / "h", "--out", tmp_path / "h.png", "--n", 2) == 0
     sheet = cv2.imread(str(tmp_path / "h.png"))
     assert sheet.shape[0] == 2 * 48 + GAP
     # an images set: a grid of the images
@@ -68,20 +64,20 @@ def test_inspect_cli_all_kinds(tmp_path):
     ph.mkdir()
     for i in range(5):
         cv2.imwrite(str(ph / f"p{i}.png"), np.full((40, 40), 40 * i, np.uint8))
-    assert run(["pack-images", ph, tmp_path / "im", "--size", 32]) == 0
-    assert run(["inspect", tmp_path / "im", "--out", tmp_path / "im.png"]) == 0
+    assert datagen_exit("pack-images", ph, tmp_path / "im", "--size", 32) == 0
+    assert datagen_exit("inspect", tmp_path / "im", "--out", tmp_path / "im.png") == 0
     grid = cv2.imread(str(tmp_path / "im.png"), cv2.IMREAD_GRAYSCALE)
     assert grid.shape == (2 * 32 + GAP, 4 * 32 + 3 * GAP)
     assert grid[16, 3 * (32 + GAP) + 16] == 120 and grid[32 + GAP + 16, 16] == 160
     # a shapes set: keypoints drawn as red circles of radius 2
     generate_set(tmp_path / "sh", "shapes", 2, shapes_sample, {"seed": 0}, samples_per_shard=2)
-    assert run(["inspect", tmp_path / "sh", "--out", tmp_path / "sh.png"]) == 0
+    assert datagen_exit("inspect", tmp_path / "sh", "--out", tmp_path / "sh.png") == 0
     rgb = cv2.cvtColor(cv2.imread(str(tmp_path / "sh.png")), cv2.COLOR_BGR2RGB).astype(int)
     assert rgb[12, 12, 0] > 150 and rgb[12, 12, 1] < 120  # on the circle around (10, 12)
     assert rgb[12, 10].tolist() == [50, 50, 50]  # its centre untouched
     # bad input: not a set; not a PNG name
-    assert run(["inspect", tmp_path / "fe", "--out", tmp_path / "x.png"]) == 2
-    assert run(["inspect", tmp_path / "im", "--out", tmp_path / "x.jpg"]) == 2
+    assert datagen_exit("inspect", tmp_path / "fe", "--out", tmp_path / "x.png") == 2
+    assert datagen_exit("inspect", tmp_path / "im", "--out", tmp_path / "x.jpg") == 2
     assert not (tmp_path / "x.png").exists()
 
 
@@ -92,5 +88,5 @@ def shapes_sample(index: int) -> dict:
 
 def test_default_sheet_path(tmp_path):
     generate_set(tmp_path / "sh", "shapes", 1, shapes_sample, {"seed": 0}, samples_per_shard=1)
-    assert run(["inspect", tmp_path / "sh"]) == 0
+    assert datagen_exit("inspect", tmp_path / "sh") == 0
     assert (tmp_path / "sh-sheet.png").is_file()

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import datagen_exit
 
 from datagen.kitti360 import Kitti360Config, subsample_kitti360
 
@@ -300,38 +301,32 @@ def test_rerun_resumes_with_the_same_files(tree, tmp_path):
         subsample_kitti360(root, out, Kitti360Config(min_distance=6.0), progress=False)
 
 
-def _cli(*args) -> int:
-    from datagen.cli import main
-
-    with pytest.raises(SystemExit) as e:
-        main(list(args))
-    return e.value.code
 
 
 def test_cli_errors_exit_2_and_write_nothing(tmp_path, capsys):
     root = tmp_path / "k"
     _build_tree(root, seqs={"2013_05_28_drive_0000_sync": (30, 0, [], [])}, missing=None, calib=False)
     out = tmp_path / "out"
-    assert _cli("kitti360", str(root), str(out)) == 2
+    assert datagen_exit("kitti360", str(root), str(out)) == 2
     assert "image_02.yaml: missing calibration" in capsys.readouterr().err
     (root / "calibration").mkdir()
     _write_yaml(root / "calibration" / "image_02.yaml", "image_02", FE_SIZE)
     (root / "calibration" / "image_03.yaml").write_text("%YAML:1.0\nmodel_type: MEI\nimage_width: 16\n")
-    assert _cli("kitti360", str(root), str(out)) == 2
+    assert datagen_exit("kitti360", str(root), str(out)) == 2
     assert "image_03.yaml" in capsys.readouterr().err
     # nothing usable: the only camera with calibration has no images at all
     for p in (root / "data_2d_raw" / "2013_05_28_drive_0000_sync" / "image_02" / "data_rgb").iterdir():
         p.unlink()
-    assert _cli("kitti360", str(root), str(out), "--cameras", "image_02") == 2
+    assert datagen_exit("kitti360", str(root), str(out), "--cameras", "image_02") == 2
     err = capsys.readouterr().err
     assert "nothing usable" in err and "image missing" not in err.split("error:")[1]
     assert not out.exists()
-    assert _cli("kitti360", str(root), str(root / "inside")) == 2
+    assert datagen_exit("kitti360", str(root), str(root / "inside")) == 2
     assert "must not lie inside" in capsys.readouterr().err
     poses = root / "data_poses" / "2013_05_28_drive_0000_sync" / "poses.txt"
     lines = poses.read_text().splitlines()
     poses.write_text("\n".join(lines[:2] + [" ".join(lines[2].split()[:12])] + lines[3:]) + "\n")
-    assert _cli("kitti360", str(root), str(out), "--cameras", "image_02") == 2
+    assert datagen_exit("kitti360", str(root), str(out), "--cameras", "image_02") == 2
     assert "poses.txt:3: expected a frame number and 12 numbers" in capsys.readouterr().err
     assert not out.exists()
 
@@ -339,13 +334,13 @@ def test_cli_errors_exit_2_and_write_nothing(tmp_path, capsys):
 def test_cli_runs_and_reports(tree, tmp_path, capsys):
     root, _ = tree
     out = tmp_path / "out"
-    assert _cli("kitti360", str(root), str(out), "--min-distance", "3", "--test-count", "4", "--sequences", "0000,0002") == 0
+    assert datagen_exit("kitti360", str(root), str(out), "--min-distance", "3", "--test-count", "4", "--sequences", "0000,0002") == 0
     err = capsys.readouterr().err
     assert "2013_05_28_drive_0000_sync: 150 frames, 130 with pose" in err
     assert "no pose (distance sampling needs one)" in err
     rep = json.loads((out / "report.json").read_text())
     assert set(rep["sequences"]) == {"2013_05_28_drive_0000_sync", "2013_05_28_drive_0002_sync"}
-    assert _cli("kitti360", "--help") == 0
+    assert datagen_exit("kitti360", "--help") == 0
     assert "Example" in capsys.readouterr().out
 
 

@@ -6,17 +6,13 @@ import json
 import shutil
 
 import pytest
+from helpers import datagen_exit
 
 from datagen.cards import parse_front_matter
-from datagen.cli import main
 from datagen.provenance import read_sources
 from hybridpoint.io import InputError
 
 
-def _run(args):
-    with pytest.raises(SystemExit) as e:
-        main(args)
-    assert e.value.code == 0
 
 
 def test_cubemap_sources_reach_the_hybrid_card(tmp_path, repo_dir):
@@ -24,9 +20,9 @@ def test_cubemap_sources_reach_the_hybrid_card(tmp_path, repo_dir):
     shutil.copytree(repo_dir / "data" / "cubemaps" / "hall", cubes / "hall")
     sources = [{"name": "my captures", "licence": "CC0", "url": "https://example.org"}]
     (cubes / "sources.json").write_text(json.dumps(sources))
-    _run(["cubemap2fisheye", str(cubes), str(tmp_path / "fe"), "--layout", "faces", "--size", "96"])
+    assert datagen_exit("cubemap2fisheye", str(cubes), str(tmp_path / "fe"), "--layout", "faces", "--size", "96") == 0
     assert read_sources(tmp_path / "fe") == sources
-    _run(["sample-perspectives", str(tmp_path / "fe"), str(tmp_path / "set"), "--k", "1", "--size", "64"])
+    assert datagen_exit("sample-perspectives", str(tmp_path / "fe"), str(tmp_path / "set"), "--k", "1", "--size", "64") == 0
     front = parse_front_matter((tmp_path / "set" / "DATACARD.md").read_text())
     assert front["sources"] == sources and front["licence"].startswith("CC0")
 

@@ -7,6 +7,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from helpers import datagen_exit
 
 from datagen.shapes import PRIMITIVES, ShapesConfig, draw_sample, make_sample, make_shapes_set
 
@@ -164,21 +165,15 @@ def test_shapes_set_format_and_same_bytes_for_1_and_2_workers(tmp_path):
     assert json.loads((one / "index.json").read_text())["config"]["shapes"]["width"] == 64
 
 
-def _cli(*args) -> int:
-    from datagen.cli import main
-
-    with pytest.raises(SystemExit) as e:
-        main(list(args))
-    return e.value.code
 
 
 def test_cli(tmp_path, capsys):
     out = tmp_path / "s"
-    assert _cli("synthetic-shapes", str(out), "--count", "4", "--size", "64x48", "--primitives", "cube,star", "--seed", "3") == 0
+    assert datagen_exit("synthetic-shapes", str(out), "--count", "4", "--size", "64x48", "--primitives", "cube,star", "--seed", "3") == 0
     assert (out / "index.json").is_file() and (out / "DATACARD.md").is_file()
     idx = json.loads((out / "index.json").read_text())
     assert idx["count"] == 4 and idx["config"]["shapes"]["primitives"] == ["cube", "star"]
-    assert _cli("synthetic-shapes", str(tmp_path / "bad"), "--count", "4", "--primitives", "circle") == 2
+    assert datagen_exit("synthetic-shapes", str(tmp_path / "bad"), "--count", "4", "--primitives", "circle") == 2
     assert "unknown ['circle']" in capsys.readouterr().err and not (tmp_path / "bad").exists()
-    assert _cli("synthetic-shapes", "--help") == 0
+    assert datagen_exit("synthetic-shapes", "--help") == 0
     assert "Example" in capsys.readouterr().out
