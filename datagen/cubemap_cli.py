@@ -4,21 +4,10 @@ from __future__ import annotations
 
 import click
 
+from hybridpoint.cli.common import parse_size
 from hybridpoint.io import InputError
 
 from .cubemap import LAYOUTS, CubemapConfig, cubemap2fisheye as run
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        parts = [int(p) for p in text.lower().split("x")]
-        if len(parts) == 1:
-            parts *= 2
-        if len(parts) != 2 or min(parts) <= 0:
-            raise ValueError
-    except ValueError:
-        raise InputError(f"--size: expected S or WxH in pixels, got {text!r}") from None
-    return parts[0], parts[1]
 
 
 def _params(items: tuple[str, ...]) -> dict[str, float]:
@@ -51,7 +40,7 @@ def build_camera(camera_file, model: str, size: str, fov: float, params: tuple[s
     if camera_file is not None:
         return cameras.load_camera(camera_file)
     try:
-        return cameras.fisheye_like(model, _size(size), fov, **_params(params))
+        return cameras.fisheye_like(model, parse_size(size, min_side=1), fov, **_params(params))
     except TypeError as e:  # an unknown --param name
         raise InputError(f"--param: {e}") from None
     except InputError as e:

@@ -7,23 +7,11 @@ import sys
 
 import click
 
+from hybridpoint.cli.common import parse_size
 from hybridpoint.config import from_file, merge
 from hybridpoint.io import InputError
 
 from .perspectives import ImagesConfig, PairsConfig, PerspectivesConfig, make_hybrid_set, make_images_set, make_pairs_set
-
-
-def parse_size(value: str) -> tuple[int, int]:
-    """"320" -> (320, 320); "320x240" -> (320, 240) (width x height)."""
-    try:
-        parts = [int(p) for p in str(value).lower().split("x")]
-    except ValueError:
-        parts = []
-    if len(parts) == 1:
-        parts = parts * 2
-    if len(parts) != 2 or min(parts) < 2:
-        raise InputError(f"--size: expected N or WxH with sides >= 2, got {value!r}")
-    return parts[0], parts[1]
 
 
 def _report(out: str, index: dict, what: str) -> None:

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import click
 
+from hybridpoint.cli.common import parse_size
 from hybridpoint.config import from_file
 from hybridpoint.io import InputError
 
-from .perspectives_cli import _command_line, parse_size
+from .perspectives_cli import _command_line
 from .shapes import PRIMITIVES, ShapesConfig, make_shapes_set
 
 

@@ -52,3 +52,16 @@ def run_cli(cmd: click.Command, prog: str, argv=None) -> None:
     except click.exceptions.Exit as e:
         sys.exit(e.exit_code)
     sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def parse_size(value: str, min_side: int = 2, option: str = "--size") -> tuple[int, int]:
+    """"320" -> (320, 320); "320x240" -> (320, 240) (width x height); InputError otherwise."""
+    try:
+        parts = [int(p) for p in str(value).lower().split("x")]
+    except ValueError:
+        parts = []
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2 or min(parts) < min_side:
+        raise InputError(f"{option}: expected N or WxH in pixels with sides >= {min_side}, got {value!r}")
+    return parts[0], parts[1]
