@@ -102,15 +102,15 @@ class FeatureCache:
     def path(self, c: int) -> Path:
         return self.dir / f"chunk-{c:05d}.npz"
 
-    def get(self, c: int, images: list[np.ndarray]) -> list[Features]:
-        """Features of ``images`` (in chunk order), from the file or extracted and saved."""
+    def get(self, c: int, images: list[np.ndarray], fisheye: list[bool] | None = None) -> list[Features]:
+        """Features of ``images`` (in chunk order; ``fisheye`` flags the fisheye images), from the file or extracted and saved."""
         p = self.path(c)
         if p.is_file():
             with np.load(p) as z:
                 counts = z["counts"]
                 if len(counts) == len(images):
                     return _split(z["keypoints"], z["scores"], z["descriptors"], counts)
-        feats = self._extract(images)
+        feats = self._extract(images, fisheye or [False] * len(images))
         buf = io.BytesIO()
         np.savez(buf, keypoints=np.concatenate([f.keypoints for f in feats]), scores=np.concatenate([f.scores for f in feats]),
                  descriptors=np.concatenate([f.descriptors for f in feats]), counts=np.array([len(f.keypoints) for f in feats], np.int64))
@@ -118,10 +118,10 @@ class FeatureCache:
             tmp.write_bytes(buf.getvalue())
         return feats
 
-    def _extract(self, images: list[np.ndarray]) -> list[Features]:
-        # group images by shape so a network sees full batches (fisheye and views differ in size)
-        order = sorted(range(len(images)), key=lambda i: (images[i].shape, i))
-        got = self.method.extract_batch([images[i] for i in order])
+    def _extract(self, images: list[np.ndarray], fisheye: list[bool]) -> list[Features]:
+        # group images by kind and shape so a network sees full batches (fisheye and views differ in size)
+        order = sorted(range(len(images)), key=lambda i: (fisheye[i], images[i].shape, i))
+        got = self.method.extract_batch([images[i] for i in order], [fisheye[i] for i in order])
         out: list[Features | None] = [None] * len(images)
         for i, f in zip(order, got):
             out[i] = f
@@ -181,12 +181,13 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
     bar = tqdm(total=n * len(methods), desc="evaluate", unit="sample", disable=None)
     for c, start in enumerate(range(0, n, cfg.chunk)):
         samples = [ss.sample(i) for i in range(start, min(start + cfg.chunk, n))]
-        images = []
+        images, fisheye = [], []
         for s in samples:
             images.append(_gray(s["fisheye/image"]))
             images.extend(_gray(v) for v in s["perspective/image"])
+            fisheye.extend([True] + [False] * len(s["perspective/image"]))
         for m, cache in zip(methods, caches):
-            feats = cache.get(c, images)
+            feats = cache.get(c, images, fisheye)
             pos = 0
             for s in samples:
                 f1 = feats[pos]

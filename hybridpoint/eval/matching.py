@@ -144,7 +144,7 @@ def match_images(fisheye: str | Path, perspective: str | Path, camera_path: str 
     clock.lap("read")
     method = build_method(specs[0])
     clock.lap("load")
-    f1, f2 = method.extract_batch([img1, img2]) if img1.shape == img2.shape else (method.extract(img1), method.extract(img2))
+    f1, f2 = method.extract_batch([img1, img2], [True, False])  # the first is the fisheye image
     clock.lap("extract")
     # fisheye keypoints without a valid ray (outside the image circle) can never match
     # anything: drop them before the budget, as hybrid-eval's shared-region restriction does

@@ -4,7 +4,7 @@
 ``HybridPoint.load(path).extract(images)`` is the inference API.
 """
 
-from .inference import HybridPoint, checkpoint_dict, read_checkpoint
+from .inference import HybridPoint, checkpoint_dict, read_checkpoint, shipped_checkpoint
 from .info import format_summary, model_summary
 from .net import HybridPointNet, build_model
 from .presets import CELL, PRESETS, ModelConfig, model_config
@@ -21,4 +21,5 @@ __all__ = [
     "model_config",
     "model_summary",
     "read_checkpoint",
+    "shipped_checkpoint",
 ]

@@ -28,6 +28,17 @@ CHECKPOINT_VERSION = 1
 _WRAPPER_PREFIXES = ("module.", "_orig_mod.")
 
 
+SHIPPED_NAME = "hybridpoint-aliked-n16.pt"
+
+
+def shipped_checkpoint() -> Path:
+    """The shipped model's checkpoint: ``hybridpoint/weights/hybridpoint-aliked-n16.pt`` (package data)."""
+    path = Path(__file__).resolve().parent.parent / "weights" / SHIPPED_NAME
+    if not path.is_file():
+        raise InputError(f"{path}: the shipped model is missing from this install (reinstall hybridpoint, or pass a checkpoint)")
+    return path
+
+
 def checkpoint_dict(net: HybridPointNet, **extra) -> dict:
     """The checkpoint dict of ``net`` (plus training state in ``extra``), for torch.save."""
     return {
@@ -136,9 +147,20 @@ class HybridPoint(nn.Module):
 
     # -- checkpoints -----------------------------------------------------------
     @classmethod
-    def load(cls, path: str | Path, device=None, trusted: bool = False) -> "HybridPoint":
-        """Load a checkpoint (a model checkpoint or a full training checkpoint), in eval mode."""
+    def load(cls, path: str | Path | None = None, device=None, trusted: bool = False) -> "HybridPoint":
+        """Load a checkpoint (a model checkpoint or a full training checkpoint), in eval mode.
+
+        ``path`` None: the shipped model (``shipped_checkpoint()``, models/README.md). A
+        checkpoint of the ``aliked`` family comes back as a ``HybridAliked``, which has the
+        same ``extract`` (plus ``fisheye=`` flags).
+        """
+        if path is None:
+            path = shipped_checkpoint()
         ckpt = read_checkpoint(path, trusted=trusted)
+        if ckpt["model_config"].get("family") == "aliked":
+            from .hybrid_aliked import HybridAliked
+
+            return HybridAliked.from_checkpoint(ckpt, path, device=device)
         try:
             cfg = model_config(ckpt["model_config"])
         except InputError as e:

@@ -1,0 +1,84 @@
+"""Deformable convolution (v1 and v2) in plain torch, with ``torchvision.ops.deform_conv2d``'s signature.
+
+Why it exists: ALIKED (the ``aliked`` model family, and the ALIKED baselines) uses
+deformable 3x3 convolutions. torchvision implements them as compiled operators, and
+PyPI's torchvision cannot load its operators beside a CPU-only build of torch (it
+fails at import with "operator torchvision::nms does not exist"). This version needs
+only torch; it gathers the bilinear samples of every kernel tap (``grid_sample``,
+zeros outside the image, as torchvision does) and contracts them with the weights
+in one matmul. It is differentiable in the input, offsets, mask, weight and bias.
+
+Offsets follow torchvision (and the DCN papers): channel ``2 * (g * kk + k)`` is
+the *row* (y) offset and ``2 * (g * kk + k) + 1`` the *column* (x) offset of kernel tap
+``k = i * kw + j`` in offset group ``g``; the mask has ``g * kk + k`` channels.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def _pair(v) -> tuple[int, int]:
+    if isinstance(v, (tuple, list)):
+        return int(v[0]), int(v[1])
+    return int(v), int(v)
+
+
+def deform_conv2d(
+    input: torch.Tensor,
+    offset: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor | None = None,
+    stride=(1, 1),
+    padding=(0, 0),
+    dilation=(1, 1),
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Deformable convolution of ``input`` (B, C, H, W) with ``weight`` (O, C / groups, kh, kw).
+
+    ``offset`` is (B, 2 * G * kh * kw, Ho, Wo) and ``mask`` (B, G * kh * kw, Ho, Wo) or None,
+    G being the number of offset groups (C must be a multiple of G). Returns (B, O, Ho, Wo).
+    """
+    sh, sw = _pair(stride)
+    ph, pw = _pair(padding)
+    dh, dw = _pair(dilation)
+    b, c, h, w = input.shape
+    o, c_per_group, kh, kw = weight.shape
+    groups = c // c_per_group
+    kk = kh * kw
+    ho = (h + 2 * ph - (dh * (kh - 1) + 1)) // sh + 1
+    wo = (w + 2 * pw - (dw * (kw - 1) + 1)) // sw + 1
+    if offset.shape[-2:] != (ho, wo) or offset.shape[1] % (2 * kk):
+        raise ValueError(f"deform_conv2d: offset of shape {tuple(offset.shape)} does not fit output {ho}x{wo} and a {kh}x{kw} kernel")
+    og = offset.shape[1] // (2 * kk)
+    if c % og:
+        raise ValueError(f"deform_conv2d: {c} input channels are not divisible into {og} offset groups")
+    dtype = input.dtype
+    # base sampling positions of every tap, in input pixels (row y, column x)
+    ys = torch.arange(ho, device=input.device, dtype=dtype) * sh - ph
+    xs = torch.arange(wo, device=input.device, dtype=dtype) * sw - pw
+    ki = torch.arange(kh, device=input.device, dtype=dtype) * dh
+    kj = torch.arange(kw, device=input.device, dtype=dtype) * dw
+    base_y = (ki.repeat_interleave(kw)[:, None, None] + ys[None, :, None]).expand(kk, ho, wo)
+    base_x = (kj.repeat(kh)[:, None, None] + xs[None, None, :]).expand(kk, ho, wo)
+    off = offset.reshape(b, og, kk, 2, ho, wo)
+    py = base_y + off[:, :, :, 0]  # (B, G, kk, Ho, Wo)
+    px = base_x + off[:, :, :, 1]
+    # one ring of zeros around the input keeps grid_sample's normalisation well defined
+    # for 1-pixel inputs; taps outside it read zeros (padding_mode="zeros"), as in torchvision
+    x = F.pad(input, (1, 1, 1, 1)).reshape(b * og, c // og, h + 2, w + 2)
+    gx = (px + 1.0) * (2.0 / (w + 1)) - 1.0  # align_corners=True: -1 and 1 are the edge pixel centres
+    gy = (py + 1.0) * (2.0 / (h + 1)) - 1.0
+    grid = torch.stack((gx, gy), dim=-1).reshape(b * og, kk * ho, wo, 2)
+    cols = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=True)  # (B*G, C/G, kk*Ho, Wo)
+    cols = cols.reshape(b, og, c // og, kk, ho, wo)
+    if mask is not None:
+        cols = cols * mask.reshape(b, og, 1, kk, ho, wo)
+    # (B, C, kk, L) -> per conv group: (B, groups, C/groups * kk, L)
+    cols = cols.reshape(b, groups, c_per_group * kk, ho * wo)
+    wmat = weight.reshape(groups, o // groups, c_per_group * kk)
+    out = torch.einsum("gok,bgkl->bgol", wmat, cols).reshape(b, o, ho, wo)
+    if bias is not None:
+        out = out + bias.reshape(1, o, 1, 1)
+    return out
