@@ -281,8 +281,15 @@ class ImageSampler:
 class PairsConfig:
     """``pack-pairs``: real calibrated fisheye/perspective pairs (K = 1, H = R)."""
 
-    size: tuple[int, int] = (320, 320)  # stored (width, height) of both images
+    fisheye_size: tuple[int, ...] = ()  # stored (width, height) of the fisheye images; () = native
+    perspective_size: tuple[int, ...] = ()  # stored (width, height) of the perspective images; () = native
     color: bool = False
+
+    def __post_init__(self):
+        for name in ("fisheye_size", "perspective_size"):
+            v = tuple(getattr(self, name))
+            if v and (len(v) != 2 or min(v) < 2):
+                raise InputError(f"pack-pairs: {name} must be () (native) or (width, height) >= 2, got {v}")
 
 
 @dataclass(frozen=True)
@@ -372,15 +379,16 @@ class PairSampler:
 
     def __call__(self, index: int) -> dict:
         cfg, p = self.config, self.pairs[index]
-        w, h = cfg.size
         fe = to_gray_or_rgb(read_image(p.fisheye, grayscale=not cfg.color), cfg.color)
         pe = to_gray_or_rgb(read_image(p.perspective, grayscale=not cfg.color), cfg.color)
         cam = camera_from_json(p.camera_json)
-        K = scale_K(np.array(p.K), w / pe.shape[1], h / pe.shape[0])
+        fw, fh = cfg.fisheye_size or (fe.shape[1], fe.shape[0])
+        pw, ph = cfg.perspective_size or (pe.shape[1], pe.shape[0])
+        K = scale_K(np.array(p.K), pw / pe.shape[1], ph / pe.shape[0])
         out = {
-            "fisheye/image": resize_area(fe, (w, h)),
-            "fisheye/camera": cam.resized(w, h).to_json(),
-            "perspective/image": resize_area(pe, (w, h))[None],
+            "fisheye/image": resize_area(fe, (fw, fh)) if (fw, fh) != (fe.shape[1], fe.shape[0]) else fe,
+            "fisheye/camera": (cam.resized(fw, fh) if (fw, fh) != (cam.width, cam.height) else cam).to_json(),
+            "perspective/image": (resize_area(pe, (pw, ph)) if (pw, ph) != (pe.shape[1], pe.shape[0]) else pe)[None],
             "perspective/K": K[None],
             "perspective/H": np.array(p.R)[None],
             "perspective/params": np.full((1, 9), np.nan),
@@ -478,6 +486,14 @@ def make_pairs_set(pairs_file: str | Path, out_dir: str | Path, cfg: PairsConfig
 
     pairs_file = Path(pairs_file)
     pairs = read_pairs(pairs_file)
+    # a shard stores one image size per dataset: native sizes must agree across the pairs
+    for kind, size, paths in (("fisheye", cfg.fisheye_size, [p.fisheye for p in pairs]),
+                              ("perspective", cfg.perspective_size, [p.perspective for p in pairs])):
+        if not size:
+            sizes = {image_size(Path(x)) for x in paths}
+            if len(sizes) > 1:
+                raise InputError(f"{pairs_file}: the {kind} images have different sizes {sorted(sizes)}; "
+                                 f"pass --{kind}-size WxH to store them at one size")
     out_dir = check_output(out_dir)
     with_groups = any(p.difficulty is not None for p in pairs)
     config = {"generator": "pack-pairs", "pairs": to_dict(cfg), "input": {"file": pairs_file.name, "pairs": len(pairs), "sha256": _input_facts(pairs_file)["sha256"]}}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import shlex
 import sys
 
@@ -26,12 +27,13 @@ def _command_line() -> str:
     return "hybrid-datagen " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
-def _slicing(f):
+def _slicing(f, size: bool = True):
     f = click.option("--num-shards", type=int, default=1, show_default=True, help="Job-array size: the set is made by this many independent jobs.")(f)
     f = click.option("--shard-index", type=int, default=0, show_default=True, help="This job's slice (0-based): it makes shards i with i % N == I; run merge-index when all are done.")(f)
     f = click.option("--workers", type=int, default=1, show_default=True, help="Worker processes (same bytes for any number).")(f)
     f = click.option("--samples-per-shard", type=int, default=256, show_default=True, help="Samples per HDF5 shard.")(f)
-    f = click.option("--size", default="320", show_default=True, help="Stored image size, N or WxH (paper: 320).")(f)
+    if size:
+        f = click.option("--size", default="320", show_default=True, help="Stored image size, N or WxH (paper: 320).")(f)
     f = click.option("--color/--gray", default=False, show_default=True, help="Store RGB instead of grayscale (paper: grayscale).")(f)
     return f
 
@@ -98,24 +100,37 @@ def pack_images(input_dir, out, crop, size, color, samples_per_shard, workers, s
     _report(out, index, "images")
 
 
+def _native_or_size(value: str | None, option: str):
+    return () if value in (None, "", "native") else parse_size(value, option=option)
+
+
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("pairs", metavar="PAIRS.jsonl", type=click.Path(dir_okay=False, path_type=str))
 @click.argument("out", type=click.Path(path_type=str))
-@_slicing
-def pack_pairs(pairs, out, size, color, samples_per_shard, workers, shard_index, num_shards):
+@click.option("--fisheye-size", default="native", show_default=True, help="Stored fisheye size: native, N or WxH.")
+@click.option("--perspective-size", default="native", show_default=True, help="Stored perspective size: native, N or WxH.")
+@click.option("--size", default=None, help="Both sizes at once, N or WxH (the paper's protocol: 320).")
+@functools.partial(_slicing, size=False)
+def pack_pairs(pairs, out, fisheye_size, perspective_size, size, color, samples_per_shard, workers, shard_index, num_shards):
     """Pack real calibrated fisheye/perspective pairs into a hybrid set (K = 1, H = R).
 
     Each line of PAIRS.jsonl: {"id", "fisheye", "perspective" (paths relative to the
     file), "fisheye_camera" (camera JSON, or a path to camera.json / calib_results.txt /
     KITTI-360 yaml), "K" (3x3), "R_persp_from_fisheye" (3x3), optional "source",
-    "difficulty" (stored as source/group)}. Both images are resized to --size; K is
-    scaled to match.
+    "difficulty" (stored as source/group)}. Each image keeps its native size by default
+    (all fisheye images of a set must then share one size, and all perspective images
+    another); --fisheye-size / --perspective-size (or --size for both) resize them, with
+    the fisheye camera and K scaled to match.
 
     \b
     Example:
-      hybrid-datagen pack-pairs data/evansdale/pairs.jsonl runs/evansdale --size 320
+      hybrid-datagen pack-pairs data/evansdale/pairs.jsonl runs/evansdale               # native sizes
+      hybrid-datagen pack-pairs data/evansdale/pairs.jsonl runs/evansdale-320 --size 320  # the paper's protocol
     """
-    cfg = PairsConfig(size=parse_size(size), color=color)
+    if size is not None:
+        fisheye_size = perspective_size = size
+    cfg = PairsConfig(fisheye_size=_native_or_size(fisheye_size, "--fisheye-size"),
+                      perspective_size=_native_or_size(perspective_size, "--perspective-size"), color=color)
     index = make_pairs_set(pairs, out, cfg, samples_per_shard, workers, shard_index, num_shards,
                            facts={"generator": _command_line()})
     _report(out, index, "pairs")

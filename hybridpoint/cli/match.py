@@ -11,7 +11,7 @@ from .common import run_cli
 @click.argument("fisheye", type=click.Path(dir_okay=False))
 @click.argument("perspective", type=click.Path(dir_okay=False))
 @click.option("--camera", "camera_path", required=True, type=click.Path(dir_okay=False), help="Fisheye camera: camera JSON, OCamCalib calib_results.txt or KITTI-360 yaml.")
-@click.option("--checkpoint", default=None, help="HybridPoint checkpoint (for --method ours).")
+@click.option("--checkpoint", default=None, help="HybridPoint checkpoint for --method ours (default: the shipped model).")
 @click.option("--method", default="ours", show_default=True, help="ours, sift, orb, akaze, brisk (or LABEL=CHECKPOINT).")
 @click.option("--perspective-K", "perspective_k", default=None, help="Perspective intrinsics: fx,fy,cx,cy or a JSON file (needed by --estimate).")
 @click.option("--estimate", is_flag=True, help="Fit the ray-space homography (or rotation) with RANSAC on rays; report inliers.")
@@ -28,6 +28,7 @@ def match_cmd(fisheye, perspective, camera_path, checkpoint, method, perspective
 
     \b
     Example:
+      hybrid-match data/examples/fisheye.png data/examples/perspective.png --camera data/examples/camera.json --out runs/match
       hybrid-match fe.png persp.png --camera camera.json --checkpoint runs/demo/joint/checkpoint.pt --out runs/match
       hybrid-match fe.png persp.png --camera calib_results.txt --checkpoint runs/demo/joint/checkpoint.pt \\
           --perspective-K 500,500,319.5,239.5 --estimate --model rotation --out runs/match

@@ -183,6 +183,36 @@ def finetune_cmd(shards, config_path, out, resume, **opts):
     click.echo(str(finetune(cfg, out, resume=resume)))
 
 
+@cli.command("calibrate", context_settings=CONTEXT)
+@click.argument("checkpoint", type=click.Path(path_type=Path))
+@click.option("--shards", multiple=True, required=True, type=click.Path(path_type=Path), help="Validation hybrid set (training locations; repeat).")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Checkpoint to write, with the chosen threshold.")
+@click.option("--thresholds", default=None, help="Comma list of candidate thresholds. [0.03,0.05,0.075,0.1,0.15,0.2,0.3]")
+@click.option("--limit", type=int, default=0, show_default=True, help="Samples per set (0 = all).")
+@click.option("--min-correct-vs-sift", type=float, default=1.2, show_default=True, help="Keep thresholds with at least this many times SIFT's correct matches.")
+@click.option("--half", is_flag=True, help="Store the weights as float16 (the shipped model).")
+def calibrate_cmd(checkpoint, shards, out, thresholds, limit, min_correct_vs_sift, half):
+    """Choose the detection threshold of a fine-tuned (aliked-family) checkpoint on validation pairs.
+
+    Prints the table (MMS@3 and correct matches per threshold, and SIFT's) as JSON.
+
+    \b
+    Example:
+      hybrid-train calibrate runs/ft/checkpoint.pt --shards runs/h-val-equi190 --shards runs/h-val-mei --out runs/ft/calibrated.pt
+    """
+    from ..finetune import DEFAULT_THRESHOLDS, calibrate_threshold
+    from ..io import InputError
+
+    try:
+        ths = tuple(float(t) for t in thresholds.split(",")) if thresholds else DEFAULT_THRESHOLDS
+    except ValueError:
+        raise InputError(f"--thresholds: expected comma-separated numbers, got {thresholds!r}") from None
+    if not ths or any(t < 0 for t in ths):
+        raise InputError(f"--thresholds: expected non-negative numbers, got {thresholds!r}")
+    res = calibrate_threshold(checkpoint, [str(s) for s in shards], out, ths, limit, min_correct_vs_sift, half)
+    click.echo(json.dumps(res, indent=1))
+
+
 @cli.command("model-info", context_settings=CONTEXT)
 @click.option("--preset", "presets", multiple=True, help="Preset(s) to describe (default: all).")
 @click.option("--size", type=int, default=320, show_default=True, help="Square image size for the FLOP count.")

@@ -203,6 +203,8 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
         "config": {
             **to_dict(cfg), "eps": list(eps), "set": str(set_dir), "set_index_sha256": set_digest, "set_kind": "real" if real else "synthetic",
             "samples": n, "method_details": {m.name: m.describe() for m in methods},
+            "fisheye_size": [int(first["fisheye/image"].shape[1]), int(first["fisheye/image"].shape[0])],
+            "perspective_size": [int(first["perspective/image"].shape[2]), int(first["perspective/image"].shape[1])],
         },
         "methods": {m.name: summarise([r for r in rows if r["method"] == m.name], eps) for m in methods},
         "pairs": sorted(rows, key=lambda r: (labels.index(r["method"]), r["sample"], r["view"])),

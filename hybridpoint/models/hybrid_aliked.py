@@ -109,6 +109,15 @@ class HybridAliked(nn.Module):
         ``inference.fisheye_scale``. Returns per image ``keypoints`` (N, 2) (x, y) in the input's
         pixels, ``scores`` (N,) descending, ``descriptors`` (N, D) unit rows.
         """
+        th = self.inference.threshold if threshold is None else threshold
+        out = self.extract_thresholds(images, [th], max_keypoints, fisheye, nms_radius, valid_masks, as_tensors)
+        return out[0][0] if not isinstance(images, (list, tuple)) else [r[0] for r in out]
+
+    @torch.inference_mode()
+    def extract_thresholds(self, images, thresholds, max_keypoints: int | None = 1000, fisheye=False, nms_radius: int | None = None,
+                           valid_masks=None, as_tensors: bool = False) -> list[list[dict]]:
+        """``extract`` at several detection thresholds from one forward pass per image:
+        ``out[i][j]`` is image i at ``thresholds[j]`` (exactly what ``extract(threshold=...)`` gives)."""
         from ..finetune import _upsample, down_coords
         from .inference import _to_float_image
 
@@ -119,26 +128,27 @@ class HybridAliked(nn.Module):
             raise InputError(f"fisheye: {len(flags)} flags for {len(imgs)} images")
         masks = [None] * len(imgs) if valid_masks is None else ([valid_masks] if single else list(valid_masks))
         inf = self.inference
-        th = inf.threshold if threshold is None else threshold
         nr = inf.nms_radius if nms_radius is None else nms_radius
         self.net.eval()
         out = []
         for i, (im, fl) in enumerate(zip(imgs, flags)):
             t = _to_float_image(im, f"images[{i}]")[0].cpu().numpy()
             s = inf.fisheye_scale if fl else inf.perspective_scale
-            up = _upsample(t, s)
-            x = torch.from_numpy(np.ascontiguousarray(up))[None, None].to(self.device)
+            x = torch.from_numpy(np.ascontiguousarray(_upsample(t, s)))[None, None].to(self.device)
             fmap, score = self.net.dense(x)
             vm = None
             if masks[i] is not None:
                 m = np.asarray(masks[i], dtype=np.uint8)
-                vm = torch.from_numpy(_upsample(m, s) > 0)[None].to(self.device) if s != 1.0 else torch.from_numpy(m > 0)[None].to(self.device)
-            kp, sc = detect(score, max_keypoints, th, nr, inf.border, vm)[0]
-            desc = self.net.descriptors(fmap, [kp])[0]
-            kp = down_coords(kp, s) if s != 1.0 else kp
-            if as_tensors:
-                out.append({"keypoints": kp, "scores": sc, "descriptors": desc})
-            else:
-                out.append({"keypoints": kp.cpu().numpy().astype(np.float32), "scores": sc.cpu().numpy().astype(np.float32),
-                            "descriptors": desc.cpu().numpy().astype(np.float32)})
-        return out[0] if single else out
+                vm = torch.from_numpy((_upsample(m, s) if s != 1.0 else m) > 0)[None].to(self.device)
+            per = []
+            for th in thresholds:
+                kp, sc = detect(score, max_keypoints, float(th), nr, inf.border, vm)[0]
+                desc = self.net.descriptors(fmap, [kp])[0]
+                kp = down_coords(kp, s) if s != 1.0 else kp
+                if as_tensors:
+                    per.append({"keypoints": kp, "scores": sc, "descriptors": desc})
+                else:
+                    per.append({"keypoints": kp.cpu().numpy().astype(np.float32), "scores": sc.cpu().numpy().astype(np.float32),
+                                "descriptors": desc.cpu().numpy().astype(np.float32)})
+            out.append(per)
+        return out

@@ -245,7 +245,7 @@ def R_y(deg):
     return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
 
 
-def test_pack_pairs(shared_dir, tmp_path):
+def test_pack_pairs(shared_dir, tmp_path, capsys):
     d = tmp_path / "pairs"
     d.mkdir()
     cam = fisheye_like("equidistant", 256, 190.0)
@@ -286,6 +286,30 @@ def test_pack_pairs(shared_dir, tmp_path):
         err = np.abs(render_perspective(smp["fisheye/image"], fcam, smp["perspective/K"][0], R, (64, 64)) - persp).mean()
         off = np.abs(render_perspective(smp["fisheye/image"], fcam, smp["perspective/K"][0], np.eye(3), (64, 64)) - persp).mean()
         assert err < 10 and err < 0.5 * off, (err, off)
+    # native sizes (the default): images, camera and K exactly as given
+    nat = tmp_path / "native"
+    assert run(["pack-pairs", d / "pairs.jsonl", nat])[0] == 0
+    assert verify_set(nat) == []
+    s = ShardSet(nat)
+    for i in range(2):
+        smp = s.sample(i)
+        assert smp["fisheye/image"].shape == (256, 256) and smp["perspective/image"].shape == (1, 72, 96)
+        np.testing.assert_array_equal(smp["fisheye/image"], cv2.imread(str(d / f"fe{i}.png"), cv2.IMREAD_GRAYSCALE))
+        np.testing.assert_allclose(smp["perspective/K"][0], K)
+        assert camera_from_json(smp["fisheye/camera"]) == cam
+        R = np.array(json.loads(lines[i])["R_persp_from_fisheye"])
+        persp = smp["perspective/image"][0].astype(float)
+        err = np.abs(render_perspective(smp["fisheye/image"], cam, K, R, (96, 72)) - persp).mean()
+        assert err < 10, err
+    # one size per option; mixed native sizes are refused with the way out named
+    mix = tmp_path / "one"
+    assert run(["pack-pairs", d / "pairs.jsonl", mix, "--fisheye-size", 128, "--perspective-size", "48x36"])[0] == 0
+    smp = ShardSet(mix).sample(0)
+    assert smp["fisheye/image"].shape == (128, 128) and smp["perspective/image"].shape == (1, 36, 48)
+    cv2.imwrite(str(d / "pe1.png"), cv2.resize(cv2.imread(str(d / "pe1.png")), (80, 60)))
+    capsys.readouterr()
+    code, err = run(["pack-pairs", d / "pairs.jsonl", tmp_path / "o3"], capsys)
+    assert code == 2 and "--perspective-size" in err and "pairs.jsonl" in err and not (tmp_path / "o3").exists()
     # bad pairs: not a rotation; a missing image
     bad = json.loads(lines[0])
     bad["R_persp_from_fisheye"] = (2 * np.eye(3)).tolist()

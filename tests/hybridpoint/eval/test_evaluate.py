@@ -100,6 +100,8 @@ def test_evaluate_synthetic(synthetic_set, tiny_checkpoint, tmp_path):
     path = evaluate_set(synthetic_set, out, cfg)
     res = json.loads(path.read_text())
     assert res["config"]["eps"] == [3.0, 5.0] and res["config"]["set_kind"] == "synthetic"
+    assert res["config"]["fisheye_size"] == [160, 160] and res["config"]["perspective_size"] == [96, 96]
+    assert "fisheye 160x160, perspective 96x96" in (out / "report.md").read_text()
     assert list(res["methods"]) == ["ours", "sift", "orb"]
     keys = {"pairs", "rep@3", "rep@5", "mms@3", "mms@5", "precision@3", "precision@5", "matches"}
     for name, per in res["methods"].items():
@@ -154,8 +156,8 @@ def test_evaluate_real_pairs_uses_5_10(real_set, tmp_path):
 def test_bad_inputs(tmp_path, synthetic_set):
     with pytest.raises(InputError, match="nope"):
         evaluate_set(tmp_path / "nope", tmp_path / "o", EvalConfig(methods="sift"))
-    with pytest.raises(InputError, match="needs --checkpoint"):
-        evaluate_set(synthetic_set, tmp_path / "o", EvalConfig())
+    with pytest.raises(InputError, match="nope.pt: checkpoint not found"):
+        evaluate_set(synthetic_set, tmp_path / "o", EvalConfig(checkpoint=str(tmp_path / "nope.pt")))
 
 
 def test_cli(synthetic_set, tmp_path):
