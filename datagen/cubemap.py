@@ -359,7 +359,7 @@ DEFAULT_FACE_NAMES = {
 #: Canonical face (F R B L U D) of each file of the layout's order. OpenGL: +X -X +Y -Y
 #: +Z -Z with the spec's addressing (no flips: +X = R, -X = L, +Y = U, -Y = D, +Z = F,
 #: -Z = B, given this frame with y down; files written by Filament's cmgen with its
-#: default mirroring, like Open3D's, are NOT in this addressing: see shared/data/README.md);
+#: default mirroring, like Open3D's, are NOT in this addressing: see data_cards/sample-cubemaps.md);
 #: OmniSCV: 1..6 = F B L R U D, each face in the canonical orientation.
 LAYOUT_FACE_ORDER = {"faces": "FRBLUD", "opengl": "RLUDFB", "omniscv": "FBLRUD"}
 FOLDER_LAYOUTS = ("faces", "opengl", "omniscv")

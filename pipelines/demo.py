@@ -17,7 +17,7 @@ Runs the paper's whole procedure at CPU scale on the cube maps shipped in data/c
 Everything lands in --out; an interrupted run resumes where it stopped.
 
     python -m pipelines.demo --out runs/demo
-    python -m pipelines.demo --out runs/proof --cubemaps ../shared/data/cubemaps \\
+    python -m pipelines.demo --out runs/proof --cubemaps data/cubemaps \\
         --train hall,konzerthaus,nightlights,park --test brightday,crossroads,park2,pillars,streetlamp \\
         --scale 4
 """

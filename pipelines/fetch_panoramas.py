@@ -64,19 +64,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-FACES = "FRBLUD"
-#: (forward, right, down) of each canonical face, as datagen/cubemap.py FACE_AXES.
-FACE_AXES = np.array(
-    [
-        [[0, 0, 1], [1, 0, 0], [0, 1, 0]],  # F
-        [[1, 0, 0], [0, 0, -1], [0, 1, 0]],  # R
-        [[0, 0, -1], [-1, 0, 0], [0, 1, 0]],  # B
-        [[-1, 0, 0], [0, 0, 1], [0, 1, 0]],  # L
-        [[0, -1, 0], [1, 0, 0], [0, 0, 1]],  # U
-        [[0, 1, 0], [1, 0, 0], [0, 0, -1]],  # D
-    ],
-    dtype=np.float64,
-)
+from datagen.cubemap import FACE_AXES, FACES  # (forward, right, down) of each canonical face
+
 #: Canonical face <- three.js / OpenGL file (see the module docstring), no flips.
 GL_TO_CANONICAL = {"F": "posz", "R": "posx", "B": "negz", "L": "negx", "U": "posy", "D": "negy"}
 GL_FILES = ("posx", "negx", "posy", "negy", "posz", "negz")
