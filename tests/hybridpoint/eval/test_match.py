@@ -90,8 +90,11 @@ def test_bad_inputs(pair, tmp_path):
     small = CAM.resized(320, 320)
     save_camera(small, tmp_path / "small.json")
     assert run([pair / "fe.png", pair / "persp.png", "--camera", tmp_path / "small.json", "--method", "sift", "--out", tmp_path]) == 2
-    assert run(base[:2] + ["--camera", pair / "camera.json", "--out", tmp_path]) == 2  # ours without --checkpoint
+    assert run(base[:2] + ["--camera", pair / "camera.json", "--checkpoint", tmp_path / "nope.pt", "--out", tmp_path]) == 2
     assert not (tmp_path / "matches.json").exists()
+    # ours without --checkpoint is the shipped model
+    assert run(base[:2] + ["--camera", pair / "camera.json", "--out", tmp_path / "shipped"]) == 0
+    assert json.loads((tmp_path / "shipped" / "matches.json").read_text())["method"]["checkpoint"].endswith("hybridpoint-aliked-n16.pt")
     assert run(["--help"]) == 0
 
 
