@@ -46,19 +46,9 @@ from pathlib import Path
 import numpy as np
 
 from .io import InputError, atomic_path, write_json_atomic
-
-FINETUNE_FORMAT = "hybridpoint-checkpoint"
-
-
-@dataclass
-class InferenceConfig:
-    """How the model is applied (stored in the checkpoint, used by ``HybridAliked.extract``)."""
-
-    fisheye_scale: float = 2.0  # fisheye images are upsampled by this factor before detection
-    perspective_scale: float = 1.0
-    nms_radius: int = 2
-    threshold: float = 0.2  # detection threshold on the score map (ALIKED's published default)
-    border: int = 2
+from .geometry.warp import down_coords, up_coords, upsample
+from .models.hybrid_aliked import InferenceConfig
+from .models.inference import CHECKPOINT_FORMAT
 
 
 @dataclass
@@ -96,7 +86,7 @@ def _load_init(net, cfg: FinetuneConfig):
     if not path.is_file():
         raise InputError(f"{path}: initial weights not found")
     state = torch.load(path, map_location="cpu", weights_only=True)
-    if isinstance(state, dict) and state.get("format") == FINETUNE_FORMAT:
+    if isinstance(state, dict) and state.get("format") == CHECKPOINT_FORMAT:
         state = state["model"]
     missing, unexpected = net.load_state_dict(state, strict=False)
     if missing or unexpected:
@@ -114,24 +104,6 @@ def _photometric(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     g = rng.uniform(0.8, 1.25)
     x = np.clip(img.astype(np.float32) / 255.0, 0, 1) ** g
     return np.clip(a * (x - 0.5) + 0.5 + b, 0.0, 1.0).astype(np.float32)
-
-
-def _upsample(img: np.ndarray, s: float) -> np.ndarray:
-    import cv2
-
-    if s == 1.0:
-        return img
-    h, w = img.shape
-    return cv2.resize(img, (int(round(w * s)), int(round(h * s))), interpolation=cv2.INTER_LINEAR)
-
-
-def up_coords(x: np.ndarray, s: float) -> np.ndarray:
-    """Pixel coordinates in an image -> the same points in it resized by ``s`` (centres at integers)."""
-    return (x + 0.5) * s - 0.5
-
-
-def down_coords(x, s: float):
-    return (x + 0.5) / s - 0.5
 
 
 def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.random.Generator) -> tuple:
@@ -162,7 +134,7 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
         v_img = np.stack([_photometric(v, rng) for v in views])
     else:
         f_img, v_img = fish.astype(np.float32) / 255.0, views.astype(np.float32) / 255.0
-    f_up = _upsample(f_img, s)
+    f_up = upsample(f_img, s)
     fh, fw = f_up.shape
     tf = torch.from_numpy(f_up)[None, None]
     tv = torch.from_numpy(v_img)[:, None]
@@ -181,7 +153,7 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
     fish_kp = detect(score_f.detach(), cfg.fisheye_negatives, 0.0, 2, 4)[0][0]
     fish_kp_orig = down_coords(fish_kp.numpy().astype(np.float64), s)
 
-    desc_losses, det_terms, npos = [], [], 0
+    desc_losses, npos = [], 0
     target = torch.zeros((fh, fw))
     covered = torch.zeros((fh, fw), dtype=torch.bool)
     for k in range(nv):
@@ -336,12 +308,14 @@ def calibrate_threshold(checkpoint: str | Path, sets: list, out: str | Path, thr
     from .eval.evaluate import view_mapping
     from .eval.methods import MethodConfig, OpenCVMethod
     from .geometry.cameras import camera_from_json
-    from .models import HybridPoint
+    from .models import read_checkpoint
+    from .models.hybrid_aliked import HybridAliked
     from .shards import ShardSet
 
-    model = HybridPoint.load(checkpoint)
-    if getattr(model.config, "family", None) != "aliked":
+    ck = read_checkpoint(checkpoint)
+    if ck["model_config"].get("family") != "aliked":
         raise InputError(f"{checkpoint}: threshold calibration is for aliked-family checkpoints")
+    model = HybridAliked.from_checkpoint(ck, checkpoint)
     sift = OpenCVMethod("sift", MethodConfig())
     ths = sorted(float(t) for t in thresholds)
     rows: dict[float, list] = {t: [] for t in ths}
@@ -381,9 +355,6 @@ def calibrate_threshold(checkpoint: str | Path, sets: list, out: str | Path, thr
     result = {"checkpoint": str(checkpoint), "sets": [str(x) for x in sets], "pairs": len(sift_rows), "sift_correct@3": sift_correct,
               "sift_mms@3": metrics.aggregate(sift_rows, (3.0,))["mms@3"], "min_correct_vs_sift": min_correct_vs_sift,
               "table": table, "chosen": best["threshold"]}
-    import torch
-
-    ck = torch.load(checkpoint, map_location="cpu", weights_only=True)
     extra = {"recipe": ck.get("recipe"), "calibration": result} if ck.get("recipe") is not None else {"calibration": result}
     model.save(out, half=half, **extra)
     return result

@@ -40,8 +40,6 @@ from .io import InputError, atomic_path, write_json_atomic
 from .losses import LossConfig
 
 STAGES = ("detector", "joint")
-CHECKPOINT_FORMAT = "hybridpoint-checkpoint"
-CHECKPOINT_VERSION = 1
 
 
 # -- configuration ------------------------------------------------------------------------

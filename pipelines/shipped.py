@@ -25,7 +25,6 @@ complete, so an interrupted run resumes.
 
 from __future__ import annotations
 
-import json
 import shutil
 import sys
 import time
@@ -76,14 +75,16 @@ def hybrid_set(cubes: Path, out: Path, name: str, cam: list, seed: int, rotation
 
 
 def finetune(out: Path, shards: list[Path], n_steps: int, log) -> Path:
-    ckpt = out / "checkpoint.pt"
-    final = out / "final.json"
-    if steps.done(final, "fine-tuning run"):
-        return ckpt
-    opts = ["--resume"] if ckpt.exists() else [a for s in shards for a in ("--shards", s)] + ["--steps", n_steps, "--seed", 0]
-    steps.run("hybrid-train", "finetune", "--out", out, *opts, log=log)
-    final.write_text(json.dumps({"checkpoint": str(ckpt)}) + "\n")
-    return ckpt
+    return steps.train(out, *[a for s in shards for a in ("--shards", s)], "--steps", n_steps, "--seed", 0, log=log, command="finetune")
+
+
+def calibrate(ckpt: Path, val_sets: list[Path], limit: int, log, *opts) -> Path:
+    """``hybrid-train calibrate`` into ``calibrated.pt`` beside the checkpoint (skipped when it exists)."""
+    out = ckpt.parent / "calibrated.pt"
+    if not steps.done(out, "calibrated checkpoint"):
+        steps.run("hybrid-train", "calibrate", ckpt, *[a for s in val_sets for a in ("--shards", s)], "--limit", limit, *opts,
+                  "--out", out, log=log)
+    return out
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -127,10 +128,7 @@ def main(out: Path, panoramas: Path | None, write_docs: bool, install: bool, qui
 
     # 2. the model: fine-tune, then choose the detection threshold on validation pairs
     ckpt = finetune(out / "ft-main", train_sets, q["steps"], log)
-    calibrated = out / "ft-main" / "calibrated.pt"
-    if not steps.done(calibrated, "calibrated checkpoint"):
-        steps.run("hybrid-train", "calibrate", ckpt, *[a for s in val_sets for a in ("--shards", s)], "--limit", q["limit"],
-                  "--half", "--out", calibrated, log=log)
+    calibrated = calibrate(ckpt, val_sets, q["limit"], log, "--half")
 
     # 3. the paper's ablation: the same recipe and budget on perspective-only sources
     persp = []
@@ -143,12 +141,7 @@ def main(out: Path, panoramas: Path | None, write_docs: bool, install: bool, qui
                                      "--config", REPO / "configs" / "perspective-only-views.toml", log=log))
     abl_persp = finetune(out / "abl-persp", persp, q["abl_steps"], log)
     abl_hybrid = finetune(out / "abl-hybrid", train_sets, q["abl_steps"], log)
-    abl = {}
-    for name, ck in (("abl-persp", abl_persp), ("abl-hybrid", abl_hybrid)):
-        abl[name] = ck.parent / "calibrated.pt"
-        if not steps.done(abl[name], "calibrated checkpoint"):
-            steps.run("hybrid-train", "calibrate", ck, *[a for s in val_sets for a in ("--shards", s)], "--limit", q["limit"],
-                      "--out", abl[name], log=log)
+    abl = {name: calibrate(ck, val_sets, q["limit"], log) for name, ck in (("abl-persp", abl_persp), ("abl-hybrid", abl_hybrid))}
 
     # 4. evaluation on the held-out locations, one set per fisheye model
     methods = ",".join([f"ours={calibrated}", q["peers"], q["scaled"], f"hybrid-{q['abl_steps']}={abl['abl-hybrid']}",

@@ -81,19 +81,20 @@ def shard_set(cmd: str, inp: Path | None, out: Path, *opts, log=None) -> Path:
     return out
 
 
-def train(out: Path, *opts, log=None, nproc: int = 1) -> Path:
-    """A training run; resumed from its checkpoint if an earlier pipeline run stopped in it.
-    ``nproc`` > 1 runs it under torchrun (DDP)."""
+def train(out: Path, *opts, log=None, nproc: int = 1, command: str = "train") -> Path:
+    """A training run (``hybrid-train COMMAND``: train, or finetune); resumed from its
+    checkpoint if an earlier pipeline run stopped in it. ``nproc`` > 1 runs it under
+    torchrun (DDP; ``train`` only)."""
     ckpt = out / "checkpoint.pt"
     final = out / "final.json"
-    if done(final, "training run"):
+    if done(final, f"{command} run"):
         return ckpt
     resume = ["--resume"] if ckpt.exists() else []
     if nproc > 1:
         run(f"torchrun --nproc_per_node {nproc} -m hybridpoint.train", "--out", out, *(resume or opts),
             log=log, argv=torchrun(nproc))
     else:
-        run("hybrid-train", "train", "--out", out, *(resume or opts), log=log)
+        run("hybrid-train", command, "--out", out, *(resume or opts), log=log)
     final.write_text(json.dumps({"checkpoint": str(ckpt)}) + "\n")
     return ckpt
 

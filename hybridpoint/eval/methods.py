@@ -230,7 +230,7 @@ class FisheyeScaled(Method):
         return self.base.extract(image)
 
     def extract_batch(self, images: list[np.ndarray], fisheye: list[bool] | None = None) -> list[Features]:
-        import cv2
+        from ..geometry.warp import down_coords, upsample
 
         flags = list(fisheye or [False] * len(images))
         out = []
@@ -238,12 +238,10 @@ class FisheyeScaled(Method):
             if not fl:
                 out.append(self.base.extract_batch([im])[0])
                 continue
-            h, w = im.shape[:2]
-            big = cv2.resize(_check_image(im), (int(round(w * self.scale)), int(round(h * self.scale))), interpolation=cv2.INTER_LINEAR)
+            big = upsample(_check_image(im), self.scale)
             f = self.base.extract_batch([big])[0]
-            sx, sy = big.shape[1] / w, big.shape[0] / h
-            kp = np.stack([(f.keypoints[:, 0] + 0.5) / sx - 0.5, (f.keypoints[:, 1] + 0.5) / sy - 0.5], axis=-1).astype(np.float32)
-            out.append(Features(kp.reshape(-1, 2), f.scores, f.descriptors))
+            s = np.array([big.shape[1] / im.shape[1], big.shape[0] / im.shape[0]])  # the rounded size's own ratios
+            out.append(Features(down_coords(f.keypoints, s).astype(np.float32).reshape(-1, 2), f.scores, f.descriptors))
         return out
 
     def describe(self) -> dict:

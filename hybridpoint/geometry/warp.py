@@ -51,3 +51,24 @@ def render_perspective(fisheye_image: np.ndarray, camera: CameraModel, K, H, siz
         raise ValueError(f"fisheye image is {fisheye_image.shape[1]}x{fisheye_image.shape[0]}, camera is {camera.width}x{camera.height}")
     mx, my, valid = perspective_maps(camera, K, H, size, margin_px)
     return remap(fisheye_image, mx, my, valid)
+
+
+def upsample(img: np.ndarray, s: float) -> np.ndarray:
+    """``img`` resized by ``s`` (bilinear; the same array when s = 1); pixel centres map by ``up_coords``."""
+    import cv2
+
+    if s == 1.0:
+        return img
+    h, w = img.shape[:2]
+    return cv2.resize(img, (int(round(w * s)), int(round(h * s))), interpolation=cv2.INTER_LINEAR)
+
+
+def up_coords(x, s):
+    """Pixel coordinates (design.md: centres at integers) in an image -> the same points in it
+    resized by ``s`` (a number, or per-axis (sx, sy)): x -> (x + 0.5) s - 0.5."""
+    return (x + 0.5) * s - 0.5
+
+
+def down_coords(x, s):
+    """The inverse of ``up_coords``."""
+    return (x + 0.5) / s - 0.5

@@ -2,7 +2,7 @@
 
 Checkpoints use the project's format (``format`` "hybridpoint-checkpoint", version 1)
 with ``model_config = {"family": "aliked", "variant": ...}`` and an ``inference``
-dict (``finetune.InferenceConfig``: the fisheye upsampling factor, NMS radius,
+dict (``InferenceConfig``: the fisheye upsampling factor, NMS radius,
 threshold); ``HybridPoint.load`` dispatches on the family, so every command that takes
 a checkpoint takes these.
 
@@ -15,17 +15,28 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from ..geometry.warp import down_coords, upsample
 from ..io import InputError, atomic_path
 from .aliked import AlikedNet, aliked_config, detect
+from .inference import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, _strip_prefixes, _to_float_image
 
-CHECKPOINT_FORMAT = "hybridpoint-checkpoint"
-CHECKPOINT_VERSION = 1
+
+@dataclass
+class InferenceConfig:
+    """How the model is applied (stored in the checkpoint, used by ``HybridAliked.extract``)."""
+
+    fisheye_scale: float = 2.0  # fisheye images are upsampled by this factor before detection
+    perspective_scale: float = 1.0
+    nms_radius: int = 2
+    threshold: float = 0.2  # detection threshold on the score map (ALIKED's published default)
+    border: int = 2
 
 
 def published_weights(variant: str) -> Path:
@@ -40,8 +51,6 @@ def published_weights(variant: str) -> Path:
 
 
 def _inference_config(d):
-    from ..finetune import InferenceConfig
-
     if isinstance(d, InferenceConfig):
         return d
     d = dict(d or {})
@@ -92,7 +101,7 @@ class HybridAliked(nn.Module):
             inf = _inference_config(ckpt.get("inference"))
         except InputError as e:
             raise InputError(f"{path}: {e}") from None
-        state = {k.removeprefix("module.").removeprefix("_orig_mod."): v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
+        state = {k: v.float() if v.is_floating_point() else v for k, v in _strip_prefixes(ckpt["model"]).items()}
         try:
             net.load_state_dict(state, strict=True)
         except RuntimeError as e:
@@ -118,9 +127,6 @@ class HybridAliked(nn.Module):
                            valid_masks=None, as_tensors: bool = False) -> list[list[dict]]:
         """``extract`` at several detection thresholds from one forward pass per image:
         ``out[i][j]`` is image i at ``thresholds[j]`` (exactly what ``extract(threshold=...)`` gives)."""
-        from ..finetune import _upsample, down_coords
-        from .inference import _to_float_image
-
         single = not isinstance(images, (list, tuple))
         imgs = [images] if single else list(images)
         flags = [bool(fisheye)] * len(imgs) if isinstance(fisheye, (bool, np.bool_)) else [bool(f) for f in fisheye]
@@ -134,12 +140,12 @@ class HybridAliked(nn.Module):
         for i, (im, fl) in enumerate(zip(imgs, flags)):
             t = _to_float_image(im, f"images[{i}]")[0].cpu().numpy()
             s = inf.fisheye_scale if fl else inf.perspective_scale
-            x = torch.from_numpy(np.ascontiguousarray(_upsample(t, s)))[None, None].to(self.device)
+            x = torch.from_numpy(np.ascontiguousarray(upsample(t, s)))[None, None].to(self.device)
             fmap, score = self.net.dense(x)
             vm = None
             if masks[i] is not None:
                 m = np.asarray(masks[i], dtype=np.uint8)
-                vm = torch.from_numpy((_upsample(m, s) if s != 1.0 else m) > 0)[None].to(self.device)
+                vm = torch.from_numpy((upsample(m, s) if s != 1.0 else m) > 0)[None].to(self.device)
             per = []
             for th in thresholds:
                 kp, sc = detect(score, max_keypoints, float(th), nr, inf.border, vm)[0]
