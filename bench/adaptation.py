@@ -40,7 +40,7 @@ def photo(index: int, size: int) -> dict:
     img = cv2.GaussianBlur((rng.random((size, size)) * 255).astype(np.uint8), (0, 0), 2.0)
     for _ in range(5):
         x0, y0 = rng.integers(0, size - 40, 2)
-        img[y0:y0 + 40, x0:x0 + 60] = rng.integers(0, 255)
+        img[y0 : y0 + 40, x0 : x0 + 60] = rng.integers(0, 255)
     return {"image": img, "source/id": f"photo{index}"}
 
 
@@ -83,16 +83,24 @@ def main() -> None:
     ap.add_argument("--baseline-images", type=int, default=1, help="images timed for the one-by-one baseline")
     ap.add_argument("--repeats", type=int, default=2, help="timed repetitions; the best counts")
     args = ap.parse_args()
-    cfg = merge(AdaptationConfig(), {"num_homographies": args.num_homographies, "chunk": args.chunk,
-                                     "device": args.device, "images_per_batch": 1})
+    cfg = merge(
+        AdaptationConfig(),
+        {"num_homographies": args.num_homographies, "chunk": args.chunk, "device": args.device, "images_per_batch": 1},
+    )
     torch.manual_seed(0)
     net = build_model(args.preset).eval()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         ckpt = tmp / "det.pt"
         HybridPoint(net).save(ckpt)
-        generate_set(tmp / "images", "images", args.images, lambda i: photo(i, args.size), {"bench": 1},
-                     samples_per_shard=args.images)
+        generate_set(
+            tmp / "images",
+            "images",
+            args.images,
+            lambda i: photo(i, args.size),
+            {"bench": 1},
+            samples_per_shard=args.images,
+        )
         # best of --repeats: the machine may be shared, the minimum is the least disturbed run
         batched = args.images / best(lambda r: label_set(ckpt, tmp / "images", tmp / f"labels{r}", cfg), args.repeats)
     chunk = args.chunk or (64 if args.device == "cuda" else 2)
@@ -111,9 +119,13 @@ def main() -> None:
     net = net.cpu()
     imgs = [photo(i, args.size)["image"] for i in range(args.baseline_images)]
     base = args.baseline_images / best(
-        lambda _: [one_by_one(net, im, homographies_for(i, 0, cfg)) for i, im in enumerate(imgs)], args.repeats)
-    print(f"{args.preset} preset, {args.size}x{args.size}, N = {args.num_homographies}, device {args.device} "
-          f"({torch.get_num_threads()} threads)", file=sys.stderr)
+        lambda _: [one_by_one(net, im, homographies_for(i, 0, cfg)) for i, im in enumerate(imgs)], args.repeats
+    )
+    print(
+        f"{args.preset} preset, {args.size}x{args.size}, N = {args.num_homographies}, device {args.device} "
+        f"({torch.get_num_threads()} threads)",
+        file=sys.stderr,
+    )
     print(f"batched (label_set, grid_sample)            : {batched:8.3f} images/s")
     print(f"one by one (cv2.warpPerspective, 1 view per forward): {base:8.3f} images/s")
     print(f"detector forwards alone (N views, chunks of {chunk}):    {fwd:8.3f} images/s")

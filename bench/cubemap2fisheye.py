@@ -101,11 +101,18 @@ def main(argv=None) -> None:
     t_b, t_d = slow["b"], slow["d"]
     img = ours()
     pngs = [cv2.imencode(".png", faces[f], [cv2.IMWRITE_PNG_COMPRESSION, 3])[1] for f in range(6)]
-    io = per_image({"dec": lambda: [cv2.imdecode(b, cv2.IMREAD_COLOR) for b in pngs],
-                    "enc": lambda: cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])}, max(3, repeat // 4))
+    io = per_image(
+        {
+            "dec": lambda: [cv2.imdecode(b, cv2.IMREAD_COLOR) for b in pngs],
+            "enc": lambda: cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3]),
+        },
+        max(3, repeat // 4),
+    )
     t_dec, t_enc = io["dec"], io["enc"]
 
-    print(f"6 x {n}x{n} RGB faces -> {size}x{size} equidistant fisheye, cv2 threads {cv2.getNumThreads()}, median of {repeat} calls")
+    print(
+        f"6 x {n}x{n} RGB faces -> {size}x{size} equidistant fisheye, cv2 threads {cv2.getNumThreads()}, median of {repeat} calls"
+    )
     print(f"(a) ours (atlas + cached table + remap): {1 / t_a:9.1f} images/s  ({t_a * 1e3:7.2f} ms)")
     print(f"(b) naive (table rebuilt per image):     {1 / t_b:9.1f} images/s  ({t_b * 1e3:7.2f} ms)")
     print(f"(c) bare cv2.remap lower bound:          {1 / t_c:9.1f} images/s  ({t_c * 1e3:7.2f} ms)")

@@ -43,7 +43,9 @@ def make_inputs(args, device):
     g = torch.Generator().manual_seed(0)
     n, n2 = (args.size // 8) ** 2, (args.size * 3 // 4 // 8) * (args.size // 8)
     fd = F.normalize(torch.randn(args.batch, args.dim, args.size // 8, args.size // 8, generator=g), dim=1)
-    pd = F.normalize(torch.randn(args.batch, args.views, args.dim, args.size * 3 // 4 // 8, args.size // 8, generator=g), dim=2)
+    pd = F.normalize(
+        torch.randn(args.batch, args.views, args.dim, args.size * 3 // 4 // 8, args.size // 8, generator=g), dim=2
+    )
     pos = torch.randint(0, n2, (args.batch, args.views, n), generator=g)
     pos[torch.rand(pos.shape, generator=g) > args.coverage] = -1
     return fd.to(device).requires_grad_(), pd.to(device).requires_grad_(), pos.to(device)

@@ -75,7 +75,9 @@ def import_seconds(learned: bool) -> float:
 
 def cli_seconds(args_cli: list[str]) -> float:
     t = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "hybridpoint.cli.match", *args_cli], check=True, capture_output=True, cwd=REPO)
+    subprocess.run(
+        [sys.executable, "-m", "hybridpoint.cli.match", *args_cli], check=True, capture_output=True, cwd=REPO
+    )
     return time.perf_counter() - t
 
 
@@ -86,20 +88,24 @@ def load_line() -> str:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--presets", default="tiny,small,paper", help="comma list of model presets (default tiny,small,paper)")
+    ap.add_argument(
+        "--presets", default="tiny,small,paper", help="comma list of model presets (default tiny,small,paper)"
+    )
     ap.add_argument("--checkpoint", action="append", default=[], help="also a trained checkpoint (repeatable)")
     ap.add_argument("--location", default="konzerthaus", help="cube map under data/cubemaps (default konzerthaus)")
     ap.add_argument("--size", type=int, default=640, help="fisheye and perspective size (default 640)")
     ap.add_argument("--repeat", type=int, default=3, help="in-process calls per method (default 3)")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads, as hybrid-match --threads (default 0 = auto)")
+    ap.add_argument(
+        "--threads", type=int, default=0, help="torch threads, as hybrid-match --threads (default 0 = auto)"
+    )
     ap.add_argument("--no-cli", action="store_true", help="skip the end-to-end subprocess runs")
     args = ap.parse_args(argv)
+
+    import torch
 
     from hybridpoint.eval.estimate import EstimateConfig
     from hybridpoint.eval.matching import MatchConfig, match_images, parse_K
     from hybridpoint.eval.methods import configure_torch_threads
-    import torch
-
     from hybridpoint.models import HybridPoint, build_model
 
     threads = configure_torch_threads(args.threads)
@@ -117,8 +123,12 @@ def main(argv=None) -> None:
             methods[f"ckpt{i}:{Path(c).name}"] = c
 
         def cfg_of(label):
-            return MatchConfig(method="sift" if label == "sift" else "ours", checkpoint=methods[label], estimate=True,
-                               estimate_cfg=EstimateConfig(model="homography"))
+            return MatchConfig(
+                method="sift" if label == "sift" else "ours",
+                checkpoint=methods[label],
+                estimate=True,
+                estimate_cfg=EstimateConfig(model="homography"),
+            )
 
         # one warm-up call each (file caches, oneDNN kernel selection), then interleaved rounds
         counts = {}
@@ -137,15 +147,38 @@ def main(argv=None) -> None:
         cli = {}
         if not args.no_cli:
             for label in methods:
-                extra = ["--method", "sift"] if label == "sift" else ["--checkpoint", methods[label], "--threads", str(threads)]
-                cli[label] = cli_seconds([str(fe), str(pe), "--camera", str(camera), "--perspective-K", k_text, "--estimate",
-                                          "--out", str(tmp / "cli" / label), *extra])
+                extra = (
+                    ["--method", "sift"]
+                    if label == "sift"
+                    else ["--checkpoint", methods[label], "--threads", str(threads)]
+                )
+                cli[label] = cli_seconds(
+                    [
+                        str(fe),
+                        str(pe),
+                        "--camera",
+                        str(camera),
+                        "--perspective-K",
+                        k_text,
+                        "--estimate",
+                        "--out",
+                        str(tmp / "cli" / label),
+                        *extra,
+                    ]
+                )
 
     med = {m: {s: statistics.median(v) for s, v in st.items()} for m, st in times.items()}
     for m in med:
         med[m]["total"] = sum(med[m][s] for s in STAGES)
-    print(f"{args.size}x{args.size} fisheye + {args.size}x{args.size} perspective ({args.location}), seconds, median of {args.repeat}")
-    head = f"{'method':<14}" + "".join(f"{s:>9}" for s in (*STAGES, "total")) + (f"{'cli':>8}" if cli else "") + "  ours/SIFT (total, cli)   keypoints  matches  inliers"
+    print(
+        f"{args.size}x{args.size} fisheye + {args.size}x{args.size} perspective ({args.location}), seconds, median of {args.repeat}"
+    )
+    head = (
+        f"{'method':<14}"
+        + "".join(f"{s:>9}" for s in (*STAGES, "total"))
+        + (f"{'cli':>8}" if cli else "")
+        + "  ours/SIFT (total, cli)   keypoints  matches  inliers"
+    )
     print(head)
     base = med["sift"]["total"]
     for m in methods:

@@ -108,7 +108,9 @@ def write_all(samples: list[dict], out: Path, sps: int) -> None:
 
     out.mkdir(exist_ok=True)
     for i in range(0, len(samples), sps):
-        write_shard(out / f"shard-{i // sps:05d}.h5", "hybrid", stack_samples("hybrid", samples[i:i + sps]), {"bench": 1})
+        write_shard(
+            out / f"shard-{i // sps:05d}.h5", "hybrid", stack_samples("hybrid", samples[i : i + sps]), {"bench": 1}
+        )
 
 
 def generate(folder: Path, out: Path, cfg: PerspectivesConfig, sps: int, workers: int) -> None:
@@ -156,7 +158,9 @@ def consumption(k: int, size: int, batch: int, device: str, reps: int) -> float:
 
     from hybridpoint.models import build_model
 
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
+    dev = torch.device(
+        "cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device)
+    )
     net = build_model("tiny").to(dev)
     opt = torch.optim.Adam(net.parameters(), 1e-3)
     x = torch.rand(batch * (k + 1), 1, size, size, device=dev)
@@ -202,12 +206,16 @@ def main():
         tmp = Path(tmp)
         (tmp / "fe").mkdir()
         make_input(tmp / "fe", n, args.input_size)
-        cfg = PerspectivesConfig(k=args.k, size=(args.size, args.size), homography=HomographyConfig(size=(args.size, args.size)))
+        cfg = PerspectivesConfig(
+            k=args.k, size=(args.size, args.size), homography=HomographyConfig(size=(args.size, args.size))
+        )
         sampler, _ = sampler_for(tmp / "fe", cfg)
         samples = [sampler(i) for i in range(n)]
         load0 = os.getloadavg()
-        print(f"input: {n} fisheye PNGs {args.input_size}x{args.input_size}; K = {args.k}; stored {args.size}x{args.size}; "
-              f"{os.cpu_count()} CPUs, load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
+        print(
+            f"input: {n} fisheye PNGs {args.input_size}x{args.input_size}; K = {args.k}; stored {args.size}x{args.size}; "
+            f"{os.cpu_count()} CPUs, load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}"
+        )
         stages = {
             "decode": lambda: decode_all(tmp / "fe"),
             "sampler": lambda: [sampler(i) for i in range(n)],
@@ -228,23 +236,33 @@ def main():
         def ratio(k, of):
             return med([a / b for a, b in zip(of[k], of["decode"])])
 
-        print(f"decode PNGs alone        : {n / med(wall['decode']):8.1f} images/s  ({1e3 * med(wall['decode']) / n:.2f} ms/image, "
-              f"CPU {1e3 * med(cpu['decode']) / n:.2f} ms)")
+        print(
+            f"decode PNGs alone        : {n / med(wall['decode']):8.1f} images/s  ({1e3 * med(wall['decode']) / n:.2f} ms/image, "
+            f"CPU {1e3 * med(cpu['decode']) / n:.2f} ms)"
+        )
         for k, label in (("sampler", "sample function alone    "), ("writer", "write shards alone       ")):
-            print(f"{label}: {n / med(wall[k]):8.1f} samples/s ({1e3 * med(wall[k]) / n:.2f} ms/sample)   "
-                  f"time / decode time = {ratio(k, wall):5.2f}  (CPU {ratio(k, cpu):5.2f})")
+            print(
+                f"{label}: {n / med(wall[k]):8.1f} samples/s ({1e3 * med(wall[k]) / n:.2f} ms/sample)   "
+                f"time / decode time = {ratio(k, wall):5.2f}  (CPU {ratio(k, cpu):5.2f})"
+            )
         for w in (1, 2):
             k = f"workers{w}"
-            print(f"generate, workers = {w}    : {n / med(wall[k]):8.1f} samples/s (K = {args.k})   "
-                  f"time / decode time = {ratio(k, wall):5.2f}  (per worker: {w * ratio(k, wall):5.2f}; "
-                  f"CPU {ratio(k, cpu):5.2f}; goal <= 2)")
+            print(
+                f"generate, workers = {w}    : {n / med(wall[k]):8.1f} samples/s (K = {args.k})   "
+                f"time / decode time = {ratio(k, wall):5.2f}  (per worker: {w * ratio(k, wall):5.2f}; "
+                f"CPU {ratio(k, cpu):5.2f}; goal <= 2)"
+            )
         st = med(wall["startup2"])
         net = med([(a - b) / d for a, b, d in zip(wall["workers2"], wall["startup2"], wall["decode"])])
         net_cpu = med([(a - b) / d for a, b, d in zip(cpu["workers2"], cpu["startup2"], cpu["decode"])])
-        print(f"  workers = 2 less the pool start-up ({st:.2f} s, spawn + imports, measured alone): "
-              f"time / decode time = {net:5.2f}  (per worker: {2 * net:5.2f}; CPU {net_cpu:5.2f})")
+        print(
+            f"  workers = 2 less the pool start-up ({st:.2f} s, spawn + imports, measured alone): "
+            f"time / decode time = {net:5.2f}  (per worker: {2 * net:5.2f}; CPU {net_cpu:5.2f})"
+        )
         load1 = os.getloadavg()
-        print(f"(medians of {args.rounds} interleaved rounds; load average now {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f})")
+        print(
+            f"(medians of {args.rounds} interleaved rounds; load average now {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f})"
+        )
         t_read, nr = time_reader(tmp / "set1", args.reader_passes)
         rate = nr / t_read
         if args.consumption is None:

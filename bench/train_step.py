@@ -49,7 +49,7 @@ def rectangles(index: int, size: int = 320) -> dict:
     for _ in range(6):
         x0, y0 = rng.integers(4, size // 2, 2)
         x1, y1 = x0 + rng.integers(16, size // 2 - 8, 2)
-        img[y0:y1 + 1, x0:x1 + 1] = rng.integers(110, 250)
+        img[y0 : y1 + 1, x0 : x1 + 1] = rng.integers(110, 250)
         kps += [(x0, y0), (x1, y0), (x0, y1), (x1, y1)]
     return {"image": img, "keypoints": np.array(kps, np.float32), "source/id": f"bench{index}"}
 
@@ -66,10 +66,15 @@ def hybrid(index: int, size: int, k: int) -> dict:
     rng = np.random.default_rng([1, index])
     views = HomographyConfig(size=(size, size), trans_x=(-0.5, 0.5), trans_y=(-0.5, 0.5))
     Ks, Hs = zip(*[sample_view(rng, cam, views)[:2] for _ in range(k)])
-    return {"fisheye/image": fe, "fisheye/camera": cam.to_json(),
-            "perspective/image": np.stack([render_perspective(fe, cam, K, H, (size, size)) for K, H in zip(Ks, Hs)]),
-            "perspective/K": np.stack(Ks), "perspective/H": np.stack(Hs), "perspective/params": np.full((k, 9), np.nan),
-            "source/id": f"bench{index}"}
+    return {
+        "fisheye/image": fe,
+        "fisheye/camera": cam.to_json(),
+        "perspective/image": np.stack([render_perspective(fe, cam, K, H, (size, size)) for K, H in zip(Ks, Hs)]),
+        "perspective/K": np.stack(Ks),
+        "perspective/H": np.stack(Hs),
+        "perspective/params": np.full((k, 9), np.nan),
+        "source/id": f"bench{index}",
+    }
 
 
 def random_labels(set_dir: Path, size: int, k: int, m: int = 256) -> Path:
@@ -82,8 +87,14 @@ def random_labels(set_dir: Path, size: int, k: int, m: int = 256) -> Path:
     for e in read_index(set_dir)["shards"]:
         n = e["count"]
         kp = lambda *shape: np.concatenate([rng.random(shape + (2,)) * (size - 1), np.ones(shape + (1,))], -1)
-        write_labels(out / e["name"], "hybrid", {"fisheye/keypoints": kp(n, m), "perspective/keypoints": kp(n, k, m)},
-                     e["sha256"], "bench", {})
+        write_labels(
+            out / e["name"],
+            "hybrid",
+            {"fisheye/keypoints": kp(n, m), "perspective/keypoints": kp(n, k, m)},
+            e["sha256"],
+            "bench",
+            {},
+        )
     return out
 
 
@@ -100,17 +111,30 @@ def matmul_flops(device: torch.device, bf16: bool, n: int = 2048, reps: int = 5)
         a @ b
     if device.type == "cuda":
         torch.cuda.synchronize()
-    return 2 * n ** 3 * reps / (time.perf_counter() - t)
+    return 2 * n**3 * reps / (time.perf_counter() - t)
 
 
 def bench_preset(preset: str, set_dir: Path, labels: Path | None, args, work: Path) -> dict:
-    cfg = merge(TrainConfig(), {
-        "stage": args.stage, "model": preset, "steps": args.steps + 1, "log_every": 1, "checkpoint_every": 10 ** 9,
-        "device": args.device, "amp": "bf16" if args.amp else "none", "channels_last": args.channels_last,
-        "compile": args.compile,
-        "data": {"shards": [str(set_dir)], "labels": [str(labels)] if labels else [], "batch_size": args.batch_size,
-                 "workers": args.workers},
-    })
+    cfg = merge(
+        TrainConfig(),
+        {
+            "stage": args.stage,
+            "model": preset,
+            "steps": args.steps + 1,
+            "log_every": 1,
+            "checkpoint_every": 10**9,
+            "device": args.device,
+            "amp": "bf16" if args.amp else "none",
+            "channels_last": args.channels_last,
+            "compile": args.compile,
+            "data": {
+                "shards": [str(set_dir)],
+                "labels": [str(labels)] if labels else [],
+                "batch_size": args.batch_size,
+                "workers": args.workers,
+            },
+        },
+    )
     run_dir = work / preset
     train(cfg, run_dir)
     rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()][1:]  # drop warm-up
@@ -118,8 +142,14 @@ def bench_preset(preset: str, set_dir: Path, labels: Path | None, args, work: Pa
     wait = float(np.mean([r["data_wait_fraction"] for r in rows]))
     images = args.batch_size * (1 + args.views if args.stage == "joint" else 1)
     flops = 3 * model_summary(preset, args.size)["flops"]["total"] * images
-    return {"preset": preset, "s_per_step": s_step, "samples_per_s": args.batch_size / s_step,
-            "data_wait_fraction": wait, "model_tflop_per_step": flops / 1e12, "model_flop_per_s": flops / s_step}
+    return {
+        "preset": preset,
+        "s_per_step": s_step,
+        "samples_per_s": args.batch_size / s_step,
+        "data_wait_fraction": wait,
+        "model_tflop_per_step": flops / 1e12,
+        "model_flop_per_s": flops / s_step,
+    }
 
 
 def main() -> None:
@@ -133,8 +163,12 @@ def main() -> None:
     ap.add_argument("--amp", action="store_true", help="bf16 autocast (GPU)")
     ap.add_argument("--channels-last", action="store_true")
     ap.add_argument("--compile", action="store_true")
-    ap.add_argument("--stage", default="detector", choices=["detector", "joint"],
-                    help="detector: shapes images; joint: fisheye + K views per sample (L_det + gamma L_des)")
+    ap.add_argument(
+        "--stage",
+        default="detector",
+        choices=["detector", "joint"],
+        help="detector: shapes images; joint: fisheye + K views per sample (L_det + gamma L_des)",
+    )
     ap.add_argument("--views", type=int, default=5, help="K views per fisheye image (joint stage)")
     ap.add_argument("--json", type=Path, help="also write the results here")
     args = ap.parse_args()
@@ -144,21 +178,40 @@ def main() -> None:
         n = args.batch_size * (args.steps + 2) * 2
         labels = None
         if args.stage == "joint":
-            generate_set(work / "set", "hybrid", n, lambda i: hybrid(i, args.size, args.views), {"bench": args.size},
-                         samples_per_shard=max(1, n // 4))
+            generate_set(
+                work / "set",
+                "hybrid",
+                n,
+                lambda i: hybrid(i, args.size, args.views),
+                {"bench": args.size},
+                samples_per_shard=max(1, n // 4),
+            )
             labels = random_labels(work / "set", args.size, args.views)
         else:
-            generate_set(work / "set", "shapes", n, lambda i: rectangles(i, args.size), {"bench": args.size},
-                         samples_per_shard=max(1, n // 4))
+            generate_set(
+                work / "set",
+                "shapes",
+                n,
+                lambda i: rectangles(i, args.size),
+                {"bench": args.size},
+                samples_per_shard=max(1, n // 4),
+            )
         peak = matmul_flops(device, args.amp and device.type == "cuda")
         results = [bench_preset(p, work / "set", labels, args, work) for p in args.presets]
-    print(f"{args.stage} stage, device {device} ({torch.get_num_threads()} threads), {args.size}x{args.size}, batch {args.batch_size}, "
-          f"{args.steps} timed steps, matmul baseline {peak / 1e9:.1f} GFLOP/s", file=sys.stderr)
-    print(f"{'preset':<11} {'s/step':>8} {'samples/s':>10} {'data wait':>10} {'TFLOP/step':>11} {'GFLOP/s':>9} {'MFU':>7}")
+    print(
+        f"{args.stage} stage, device {device} ({torch.get_num_threads()} threads), {args.size}x{args.size}, batch {args.batch_size}, "
+        f"{args.steps} timed steps, matmul baseline {peak / 1e9:.1f} GFLOP/s",
+        file=sys.stderr,
+    )
+    print(
+        f"{'preset':<11} {'s/step':>8} {'samples/s':>10} {'data wait':>10} {'TFLOP/step':>11} {'GFLOP/s':>9} {'MFU':>7}"
+    )
     for r in results:
         r["mfu"] = r["model_flop_per_s"] / peak
-        print(f"{r['preset']:<11} {r['s_per_step']:8.3f} {r['samples_per_s']:10.2f} {r['data_wait_fraction']:10.1%} "
-              f"{r['model_tflop_per_step']:11.4f} {r['model_flop_per_s'] / 1e9:9.1f} {r['mfu']:7.1%}")
+        print(
+            f"{r['preset']:<11} {r['s_per_step']:8.3f} {r['samples_per_s']:10.2f} {r['data_wait_fraction']:10.1%} "
+            f"{r['model_tflop_per_step']:11.4f} {r['model_flop_per_s'] / 1e9:9.1f} {r['mfu']:7.1%}"
+        )
     if args.json:
         args.json.write_text(json.dumps({"matmul_flop_per_s": peak, "results": results}, indent=2))
 

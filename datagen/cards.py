@@ -31,8 +31,19 @@ import numpy as np
 from hybridpoint.io import write_text_atomic
 from hybridpoint.shards import CARD, PARAM_NAMES, config_to_json, index_bytes
 
-FACT_KEYS = ("name", "summary", "generator", "licence", "sources", "seeds", "splits",
-             "intended_uses", "out_of_scope", "limitations", "notes")
+FACT_KEYS = (
+    "name",
+    "summary",
+    "generator",
+    "licence",
+    "sources",
+    "seeds",
+    "splits",
+    "intended_uses",
+    "out_of_scope",
+    "limitations",
+    "notes",
+)
 
 # The paper's venue and year are not in paper.tex; cite it by title and authors only.
 CITATION = """@misc{meratrujillo_hybridpoint,
@@ -66,33 +77,42 @@ _DATASETS = {
 
 _SUMMARY = {
     "hybrid": "Fisheye images, each with K perspective views synthesised from it by hybrid homographies "
-              "(x2 ~ K H r, paper section 4), for training interest points that match across fisheye "
-              "and perspective cameras.",
+    "(x2 ~ K H r, paper section 4), for training interest points that match across fisheye "
+    "and perspective cameras.",
     "images": "Perspective photographs resized for Homographic Adaptation (pseudo-label generation, paper section 3.3).",
     "shapes": "Synthetic images of geometric primitives with their interest points (junctions, corners, "
-              "blob centres), for pre-training the detector (paper section 3.3).",
+    "blob centres), for pre-training the detector (paper section 3.3).",
 }
 
 _USES = {
-    "hybrid": ["joint detector/descriptor training on fisheye/perspective pairs (paper eq. Loss)",
-               "evaluation of repeatability and matching between fisheye and perspective views"],
+    "hybrid": [
+        "joint detector/descriptor training on fisheye/perspective pairs (paper eq. Loss)",
+        "evaluation of repeatability and matching between fisheye and perspective views",
+    ],
     "images": ["Homographic Adaptation: generating detector pseudo-labels on real perspective images"],
     "shapes": ["self-supervised pre-training of the interest point detector (MagicPoint-style)"],
 }
 
 _NO_IDENTIFICATION = "any identification of people, vehicles or places in the images"
 _OUT_OF_SCOPE = {
-    "hybrid": ["metric 3D reconstruction or depth: views are related by ray-space homographies of a central "
-               "camera, not by real camera motion", _NO_IDENTIFICATION],
-    "images": ["evaluation of fisheye/perspective matching: the set holds single perspective images without "
-               "correspondences", _NO_IDENTIFICATION],
+    "hybrid": [
+        "metric 3D reconstruction or depth: views are related by ray-space homographies of a central "
+        "camera, not by real camera motion",
+        _NO_IDENTIFICATION,
+    ],
+    "images": [
+        "evaluation of fisheye/perspective matching: the set holds single perspective images without correspondences",
+        _NO_IDENTIFICATION,
+    ],
     "shapes": ["evaluating detectors on real images, or training descriptors (no correspondences)"],
 }
 
 _LIMITS = {
-    "hybrid": ["perspective views are warped from the fisheye image (bilinear): they carry its blur and "
-               "resolution, not those of a real perspective camera",
-               "the hybrid homography assumes a shared projection centre (distant scene)"],
+    "hybrid": [
+        "perspective views are warped from the fisheye image (bilinear): they carry its blur and "
+        "resolution, not those of a real perspective camera",
+        "the hybrid homography assumes a shared projection centre (distant scene)",
+    ],
     "images": ["images are resized without cropping; aspect ratios may change"],
     "shapes": ["synthetic primitives only: no texture, lighting or lens effects of real images"],
 }
@@ -154,16 +174,18 @@ def set_statistics(set_dir: str | Path, index: dict) -> dict:
     if kind == "hybrid":
         p = np.concatenate(params)
         real = np.isnan(p).all(axis=1)
-        stats.update({
-            "views_per_sample": int(persp_shape[0]),
-            "perspective_size": [int(persp_shape[2]), int(persp_shape[1])],
-            "camera_models": dict(sorted(models.items())),
-            "fisheye_cameras": len(cameras),
-            "synthetic_views": int((~real).sum()),
-            "real_rig_views": int(real.sum()),
-            "parameter_ranges": {n: _minmax(p[~real, j]) for j, n in enumerate(PARAM_NAMES)},
-            "focal_range": _minmax(np.concatenate(focals)),
-        })
+        stats.update(
+            {
+                "views_per_sample": int(persp_shape[0]),
+                "perspective_size": [int(persp_shape[2]), int(persp_shape[1])],
+                "camera_models": dict(sorted(models.items())),
+                "fisheye_cameras": len(cameras),
+                "synthetic_views": int((~real).sum()),
+                "real_rig_views": int(real.sum()),
+                "parameter_ranges": {n: _minmax(p[~real, j]) for j, n in enumerate(PARAM_NAMES)},
+                "focal_range": _minmax(np.concatenate(focals)),
+            }
+        )
     if kind == "shapes":
         n = np.concatenate(nkp)
         stats["keypoints_per_image"] = {"min": int(n.min()), "mean": round(float(n.mean()), 3), "max": int(n.max())}
@@ -187,8 +209,17 @@ def front_matter(index: dict, stats: dict, facts: dict) -> dict:
         "image_size": stats["image_size"],
         "colour": stats["colour"],
     }
-    for k in ("views_per_sample", "perspective_size", "camera_models", "fisheye_cameras", "synthetic_views",
-              "real_rig_views", "parameter_ranges", "focal_range", "keypoints_per_image"):
+    for k in (
+        "views_per_sample",
+        "perspective_size",
+        "camera_models",
+        "fisheye_cameras",
+        "synthetic_views",
+        "real_rig_views",
+        "parameter_ranges",
+        "focal_range",
+        "keypoints_per_image",
+    ):
         if k in stats:
             fm[k] = stats[k]
     fm["distinct_sources"] = stats["sources"]
@@ -234,43 +265,95 @@ def render_card(index: dict, stats: dict, facts: dict | None = None) -> str:
     fm = front_matter(index, stats, facts)
     w, h = stats["image_size"]
     size = f"{w}x{h}{' RGB' if stats['colour'] else ' grayscale'}"
-    lines = ["---", _yaml(fm), "---", "", f"# {fm['dataset_name']}", "", "## Summary", "",
-             facts.get("summary", _SUMMARY[kind]), ""]
-    what = {"hybrid": f"{stats['count']} fisheye images ({size}), each with {stats.get('views_per_sample')} "
-                      f"perspective views ({stats.get('perspective_size', [0, 0])[0]}x{stats.get('perspective_size', [0, 0])[1]})",
-            "images": f"{stats['count']} images ({size})",
-            "shapes": f"{stats['count']} images ({size}) with "
-                      f"{stats.get('keypoints_per_image', {}).get('mean')} keypoints per image on average"}[kind]
-    lines += [f"{what}, from {stats['sources']} distinct sources, in {stats['num_shards']} shards "
-              f"({stats['bytes']} bytes).", ""]
-    lines += ["## Intended uses", "", _bullets(facts.get("intended_uses", _USES[kind])), "",
-              "## Out-of-scope uses", "", _bullets(facts.get("out_of_scope", _OUT_OF_SCOPE[kind])), ""]
-    lines += ["## Structure", "", "```", "index.json          shard list with counts, sizes, sha256; the config",
-              "shard-00000.h5 ...  HDF5 shards (format hybridpoint-shard v1, see design.md)",
-              "DATACARD.md         this card", "```", "",
-              "| dataset | shape, type | content |", "| --- | --- | --- |"]
+    lines = [
+        "---",
+        _yaml(fm),
+        "---",
+        "",
+        f"# {fm['dataset_name']}",
+        "",
+        "## Summary",
+        "",
+        facts.get("summary", _SUMMARY[kind]),
+        "",
+    ]
+    what = {
+        "hybrid": f"{stats['count']} fisheye images ({size}), each with {stats.get('views_per_sample')} "
+        f"perspective views ({stats.get('perspective_size', [0, 0])[0]}x{stats.get('perspective_size', [0, 0])[1]})",
+        "images": f"{stats['count']} images ({size})",
+        "shapes": f"{stats['count']} images ({size}) with "
+        f"{stats.get('keypoints_per_image', {}).get('mean')} keypoints per image on average",
+    }[kind]
+    lines += [
+        f"{what}, from {stats['sources']} distinct sources, in {stats['num_shards']} shards ({stats['bytes']} bytes).",
+        "",
+    ]
+    lines += [
+        "## Intended uses",
+        "",
+        _bullets(facts.get("intended_uses", _USES[kind])),
+        "",
+        "## Out-of-scope uses",
+        "",
+        _bullets(facts.get("out_of_scope", _OUT_OF_SCOPE[kind])),
+        "",
+    ]
+    lines += [
+        "## Structure",
+        "",
+        "```",
+        "index.json          shard list with counts, sizes, sha256; the config",
+        "shard-00000.h5 ...  HDF5 shards (format hybridpoint-shard v1, see design.md)",
+        "DATACARD.md         this card",
+        "```",
+        "",
+        "| dataset | shape, type | content |",
+        "| --- | --- | --- |",
+    ]
     lines += [f"| `{n}` | {s} | {c} |" for n, s, c in _DATASETS[kind]]
     lines += ["", "Chunked one sample per chunk, deflate; root attributes format, version, kind, count, config.", ""]
     lines += ["## How it was made", ""]
     if facts.get("generator"):
         lines += [f"Command: `{facts['generator']}`", ""]
-    lines += [f"Made by {index['created_by']} with this config (sha256 `{fm['config_sha256']}`):", "", "```json",
-              json.dumps(index["config"], indent=2, sort_keys=True), "```", ""]
+    lines += [
+        f"Made by {index['created_by']} with this config (sha256 `{fm['config_sha256']}`):",
+        "",
+        "```json",
+        json.dumps(index["config"], indent=2, sort_keys=True),
+        "```",
+        "",
+    ]
     if kind == "hybrid" and stats.get("synthetic_views"):
-        lines += ["Homography parameters actually drawn (min, max over all synthetic views):", "",
-                  "| parameter | min | max |", "| --- | --- | --- |"]
+        lines += [
+            "Homography parameters actually drawn (min, max over all synthetic views):",
+            "",
+            "| parameter | min | max |",
+            "| --- | --- | --- |",
+        ]
         for n, r in stats["parameter_ranges"].items():
             lines.append(f"| {n} | {r[0]:.6g} | {r[1]:.6g} |" if r else f"| {n} | - | - |")
         lines.append("")
     if fm["sources"]:
         lines += ["Sources:", ""]
-        lines += [f"- {s.get('name', '?')}: licence {s.get('licence', 'unknown')}" + (f", {s['url']}" if s.get("url") else "")
-                  for s in fm["sources"]]
+        lines += [
+            f"- {s.get('name', '?')}: licence {s.get('licence', 'unknown')}" + (f", {s['url']}" if s.get("url") else "")
+            for s in fm["sources"]
+        ]
         lines.append("")
     if facts.get("notes"):
         lines += [facts["notes"], ""]
-    lines += ["## Limitations", "", _bullets(list(facts.get("limitations", [])) + _LIMITS[kind]), "",
-              "## Citation", "", "```bibtex", CITATION, "```", ""]
+    lines += [
+        "## Limitations",
+        "",
+        _bullets(list(facts.get("limitations", [])) + _LIMITS[kind]),
+        "",
+        "## Citation",
+        "",
+        "```bibtex",
+        CITATION,
+        "```",
+        "",
+    ]
     return "\n".join(lines)
 
 

@@ -91,7 +91,9 @@ def rotation_from_ypr(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.n
     return ry @ rx @ rz
 
 
-def random_orientation(rng: np.random.Generator, max_tilt_deg: float, max_roll_deg: float) -> tuple[float, float, float]:
+def random_orientation(
+    rng: np.random.Generator, max_tilt_deg: float, max_roll_deg: float
+) -> tuple[float, float, float]:
     """(yaw, pitch, roll) in degrees: the optical axis uniform over the directions of the
     sphere whose elevation is within +-max_tilt_deg (yaw uniform, sin(pitch) uniform),
     roll uniform in [-max_roll_deg, max_roll_deg]. max_tilt_deg = 90: uniform over the sphere.
@@ -140,7 +142,11 @@ def _components_face_coords(x, y, z):
     xmaj = ~zmaj & (ax >= ay)
     ymaj = ~(zmaj | xmaj)
     i8 = np.int8
-    face = np.where(zmaj, np.where(z > 0, i8(0), i8(2)), np.where(xmaj, np.where(x > 0, i8(1), i8(3)), np.where(y < 0, i8(4), i8(5))))
+    face = np.where(
+        zmaj,
+        np.where(z > 0, i8(0), i8(2)),
+        np.where(xmaj, np.where(x > 0, i8(1), i8(3)), np.where(y < 0, i8(4), i8(5))),
+    )
     m = np.where(zmaj, z, np.where(xmaj, x, y))  # the dominant component, signed
     s = np.abs(m)
     m = np.where(s > 0, m, 1)
@@ -199,7 +205,9 @@ def cube_table(camera: CameraModel, R_cube_from_cam, face_size: int, fixed_point
     return _finish(mx, my, valid, (camera.height, camera.width), fixed_point)
 
 
-def equirect_table(camera: CameraModel, R_cube_from_cam, width: int, height: int, fixed_point: bool = False) -> RemapTable:
+def equirect_table(
+    camera: CameraModel, R_cube_from_cam, width: int, height: int, fixed_point: bool = False
+) -> RemapTable:
     """Remap table from the padded equirect atlas (see ``equirect_atlas``) to the camera image."""
     rays, valid = camera_rays(camera)
     x, y, z = _rotate(rays, R_cube_from_cam)
@@ -218,7 +226,7 @@ def _cached_table(camera: CameraModel, R_key: tuple, kind: str, shape: tuple, fi
     return equirect_table(camera, R, shape[1], shape[0], fixed_point)
 
 
-def remap_table(camera: CameraModel, R_cube_from_cam, env: "Environment", fixed_point: bool = False) -> RemapTable:
+def remap_table(camera: CameraModel, R_cube_from_cam, env: Environment, fixed_point: bool = False) -> RemapTable:
     """The (cached) table for this camera, rotation and environment shape."""
     R_key = tuple(float(x) for x in np.asarray(R_cube_from_cam, dtype=np.float64).reshape(-1))
     return _cached_table(camera, R_key, env.kind, env.shape, bool(fixed_point))
@@ -453,7 +461,15 @@ def discover_locations(root: str | Path, layout: str, face_names: tuple[str, ...
     else:
         if face_names:
             raise InputError(f"--face-names: only for layouts {', '.join(FOLDER_LAYOUTS)}")
-        files = [root] if root.is_file() else sorted(p for p in root.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS and not p.name.startswith("."))
+        files = (
+            [root]
+            if root.is_file()
+            else sorted(
+                p
+                for p in root.iterdir()
+                if p.is_file() and p.suffix.lower() in IMAGE_EXTS and not p.name.startswith(".")
+            )
+        )
         stems = {}
         for p in files:
             if p.stem in stems:
@@ -472,7 +488,9 @@ def _check_square_faces(faces: list[np.ndarray], files: list[str]) -> None:
         if h != w:
             raise InputError(f"{f}: face is {w}x{h}, faces must be square")
         if (h, w) != (h0, w0):
-            raise InputError(f"{f}: face is {w}x{h} but {Path(files[0]).name} is {w0}x{h0}; all faces must have the same size")
+            raise InputError(
+                f"{f}: face is {w}x{h} but {Path(files[0]).name} is {w0}x{h0}; all faces must have the same size"
+            )
 
 
 def split_dice(img: np.ndarray, path: str = "dice") -> list[np.ndarray]:
@@ -530,8 +548,12 @@ class CubemapConfig:
     face_names: tuple[str, ...] = ()  # face file names in the layout's order; () = DEFAULT_FACE_NAMES
     grayscale: bool = False  # write 8-bit gray instead of RGB PNGs
     rotations: int = 0  # N > 0: N random orientations per location (then `orientations` is unused)
-    orientations: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0),)  # fixed (yaw, pitch, roll) degrees, one image each
-    max_tilt_deg: float = 90.0  # random: optical axis uniform over directions within this elevation of the horizon (90 = sphere)
+    orientations: tuple[tuple[float, float, float], ...] = (
+        (0.0, 0.0, 0.0),
+    )  # fixed (yaw, pitch, roll) degrees, one image each
+    max_tilt_deg: float = (
+        90.0  # random: optical axis uniform over directions within this elevation of the horizon (90 = sphere)
+    )
     max_roll_deg: float = 0.0  # random: roll uniform in [-max, max] degrees
     seed: int = 0  # random orientations: rng = default_rng([seed, location key, index])
     fixed_point: bool = False  # cv2.convertMaps fixed-point tables (1/32 texel); float maps were as fast in bench/
@@ -549,7 +571,10 @@ def view_orientations(loc: Location, cfg: CubemapConfig) -> list[tuple[float, fl
     """The (yaw, pitch, roll) of each image made from a location."""
     if cfg.rotations > 0:
         key = location_key(loc.name)
-        return [random_orientation(np.random.default_rng([cfg.seed, key, k]), cfg.max_tilt_deg, cfg.max_roll_deg) for k in range(cfg.rotations)]
+        return [
+            random_orientation(np.random.default_rng([cfg.seed, key, k]), cfg.max_tilt_deg, cfg.max_roll_deg)
+            for k in range(cfg.rotations)
+        ]
     return [tuple(float(x) for x in o) for o in cfg.orientations]
 
 
@@ -619,7 +644,11 @@ def render_location(loc: Location, camera: CameraModel, cfg: CubemapConfig, root
             atlas = environment_atlas(env)
         R = rotation_from_ypr(*ypr)
         if cfg.rotations > 0:  # one table per image: caching would only hold memory
-            table = cube_table(camera, R, env.shape[0], cfg.fixed_point) if env.kind == "cube" else equirect_table(camera, R, env.shape[1], env.shape[0], cfg.fixed_point)
+            table = (
+                cube_table(camera, R, env.shape[0], cfg.fixed_point)
+                if env.kind == "cube"
+                else equirect_table(camera, R, env.shape[1], env.shape[0], cfg.fixed_point)
+            )
         else:
             table = remap_table(camera, R, env, cfg.fixed_point)
         write_png_atomic(path, render(atlas, table), compression=cfg.png_compression)
@@ -646,15 +675,23 @@ def _prepare_output(out: Path, camera: CameraModel, cfg: CubemapConfig, root: Pa
     if out.is_dir() and any(out.iterdir()):
         cam_file, set_file = out / "camera.json", out / SETTINGS_FILE
         if not cam_file.is_file() or not set_file.is_file():
-            raise InputError(f"{out}: folder is not empty and is not a cubemap2fisheye output (no camera.json / {SETTINGS_FILE})")
+            raise InputError(
+                f"{out}: folder is not empty and is not a cubemap2fisheye output (no camera.json / {SETTINGS_FILE})"
+            )
         if read_json(cam_file) != cam:
             raise InputError(f"{cam_file}: the folder was made with another camera; use an empty output folder")
         old = read_json(set_file)
         if old != settings:
-            diff = sorted(k for k in set(old.get("config", {})) | set(settings["config"]) if old.get("config", {}).get(k) != settings["config"].get(k))
+            diff = sorted(
+                k
+                for k in set(old.get("config", {})) | set(settings["config"])
+                if old.get("config", {}).get(k) != settings["config"].get(k)
+            )
             if old.get("input") != settings["input"]:
                 diff.append("input")
-            raise InputError(f"{set_file}: the folder was made with other options ({', '.join(diff) or 'format'}); use an empty output folder")
+            raise InputError(
+                f"{set_file}: the folder was made with other options ({', '.join(diff) or 'format'}); use an empty output folder"
+            )
     (out / "images").mkdir(parents=True, exist_ok=True)
     for d in (out, out / "images"):
         for tmp in d.glob(".*.tmp*"):  # hybridpoint.io.atomic_path temporaries
@@ -665,7 +702,9 @@ def _prepare_output(out: Path, camera: CameraModel, cfg: CubemapConfig, root: Pa
         write_json_atomic(out / SETTINGS_FILE, settings)
 
 
-def cubemap2fisheye(root: str | Path, out_dir: str | Path, camera: CameraModel, cfg: CubemapConfig, workers: int = 1) -> Path:
+def cubemap2fisheye(
+    root: str | Path, out_dir: str | Path, camera: CameraModel, cfg: CubemapConfig, workers: int = 1
+) -> Path:
     """Convert every location under ``root`` into fisheye images of ``camera``.
 
     Writes ``out_dir/images/<location>_<k>.png`` (k-th orientation), ``camera.json``

@@ -7,7 +7,8 @@ import click
 from hybridpoint.cli.common import parse_size
 from hybridpoint.io import InputError
 
-from .cubemap import LAYOUTS, CubemapConfig, cubemap2fisheye as run
+from .cubemap import LAYOUTS, CubemapConfig
+from .cubemap import cubemap2fisheye as run
 
 
 def _params(items: tuple[str, ...]) -> dict[str, float]:
@@ -51,23 +52,99 @@ def build_camera(camera_file, model: str, size: str, fov: float, params: tuple[s
 @click.argument("input", type=click.Path(path_type=str))
 @click.argument("out", type=click.Path(path_type=str))
 @click.option("--layout", required=True, type=click.Choice(LAYOUTS), help="Input layout (never guessed).")
-@click.option("--face-names", default=None, help="Face file names in the layout's order, comma separated (faces: F,R,B,L,U,D; opengl: posx,negx,posy,negy,posz,negz; omniscv: 1,...,6). A name without extension matches .png/.jpg/...")
-@click.option("--camera", "camera_file", type=click.Path(path_type=str), default=None, help="Output camera file (camera.json, calib_results.txt, KITTI-360 yaml); replaces --model/--size/--fov/--param.")
-@click.option("--model", default="equidistant", show_default=True, help="Camera model (design.md names) for a centred camera whose FOV circle touches the border.")
+@click.option(
+    "--face-names",
+    default=None,
+    help="Face file names in the layout's order, comma separated (faces: F,R,B,L,U,D; opengl: posx,negx,posy,negy,posz,negz; omniscv: 1,...,6). A name without extension matches .png/.jpg/...",
+)
+@click.option(
+    "--camera",
+    "camera_file",
+    type=click.Path(path_type=str),
+    default=None,
+    help="Output camera file (camera.json, calib_results.txt, KITTI-360 yaml); replaces --model/--size/--fov/--param.",
+)
+@click.option(
+    "--model",
+    default="equidistant",
+    show_default=True,
+    help="Camera model (design.md names) for a centred camera whose FOV circle touches the border.",
+)
 @click.option("--size", default="640", show_default=True, help="Output size S or WxH in pixels.")
 @click.option("--fov", type=float, default=185.0, show_default=True, help="Full field of view in degrees.")
-@click.option("--param", "params", multiple=True, help="Model parameter NAME=VALUE (e.g. k1=0.05, xi=0.8, alpha=0.6); repeatable.")
-@click.option("--rotations", type=int, default=None, help="N random virtual-camera orientations per location (seeded); default: the fixed --orientation.")
-@click.option("--orientation", "orientations", multiple=True, help="Fixed YAW,PITCH,ROLL in degrees (yaw > 0 right, pitch > 0 up, roll > 0 clockwise); repeatable, one image each. Default 0,0,0.")
-@click.option("--max-tilt", type=float, default=None, help="Random orientations: optical axis uniform over directions within this elevation of the horizon (90 = whole sphere; default 90).")
-@click.option("--max-roll", type=float, default=None, help="Random orientations: roll uniform in [-max, max] degrees (default 0).")
+@click.option(
+    "--param", "params", multiple=True, help="Model parameter NAME=VALUE (e.g. k1=0.05, xi=0.8, alpha=0.6); repeatable."
+)
+@click.option(
+    "--rotations",
+    type=int,
+    default=None,
+    help="N random virtual-camera orientations per location (seeded); default: the fixed --orientation.",
+)
+@click.option(
+    "--orientation",
+    "orientations",
+    multiple=True,
+    help="Fixed YAW,PITCH,ROLL in degrees (yaw > 0 right, pitch > 0 up, roll > 0 clockwise); repeatable, one image each. Default 0,0,0.",
+)
+@click.option(
+    "--max-tilt",
+    type=float,
+    default=None,
+    help="Random orientations: optical axis uniform over directions within this elevation of the horizon (90 = whole sphere; default 90).",
+)
+@click.option(
+    "--max-roll", type=float, default=None, help="Random orientations: roll uniform in [-max, max] degrees (default 0)."
+)
 @click.option("--seed", type=int, default=None, help="Seed of the random orientations (default 0).")
 @click.option("--grayscale/--colour", default=None, help="Write 8-bit gray or RGB PNGs (default RGB).")
-@click.option("--g2d-position-tol", type=float, default=None, help="g2d: captures within this distance (game units) are one location (default 0.01).")
-@click.option("--g2d-angle-tol", type=float, default=None, help="g2d: tolerance in degrees of a capture's rotation to a cube face direction (default 1).")
-@click.option("--config", "config_file", type=click.Path(path_type=str), default=None, help="TOML/JSON file with CubemapConfig keys; command-line options override it.")
-@click.option("--workers", type=int, default=1, show_default=True, help="Processes (over locations); the output bytes do not depend on it.")
-def cubemap2fisheye(input, out, layout, face_names, camera_file, model, size, fov, params, rotations, orientations, max_tilt, max_roll, seed, grayscale, g2d_position_tol, g2d_angle_tol, config_file, workers):
+@click.option(
+    "--g2d-position-tol",
+    type=float,
+    default=None,
+    help="g2d: captures within this distance (game units) are one location (default 0.01).",
+)
+@click.option(
+    "--g2d-angle-tol",
+    type=float,
+    default=None,
+    help="g2d: tolerance in degrees of a capture's rotation to a cube face direction (default 1).",
+)
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(path_type=str),
+    default=None,
+    help="TOML/JSON file with CubemapConfig keys; command-line options override it.",
+)
+@click.option(
+    "--workers",
+    type=int,
+    default=1,
+    show_default=True,
+    help="Processes (over locations); the output bytes do not depend on it.",
+)
+def cubemap2fisheye(
+    input,
+    out,
+    layout,
+    face_names,
+    camera_file,
+    model,
+    size,
+    fov,
+    params,
+    rotations,
+    orientations,
+    max_tilt,
+    max_roll,
+    seed,
+    grayscale,
+    g2d_position_tol,
+    g2d_angle_tol,
+    config_file,
+    workers,
+):
     """Convert cube maps (or panoramas, or G2D captures) in INPUT into fisheye images in OUT.
 
     OUT gets images/<location>_<k>.png, camera.json (the exact calibration; pixels
@@ -97,8 +174,14 @@ def cubemap2fisheye(input, out, layout, face_names, camera_file, model, size, fo
         over["rotations"] = rotations
     if orientations:
         over["orientations"] = [list(_orientation(o)) for o in orientations]
-    for key, val in (("max_tilt_deg", max_tilt), ("max_roll_deg", max_roll), ("seed", seed), ("grayscale", grayscale),
-                     ("g2d_position_tol", g2d_position_tol), ("g2d_angle_tol_deg", g2d_angle_tol)):
+    for key, val in (
+        ("max_tilt_deg", max_tilt),
+        ("max_roll_deg", max_roll),
+        ("seed", seed),
+        ("grayscale", grayscale),
+        ("g2d_position_tol", g2d_position_tol),
+        ("g2d_angle_tol_deg", g2d_angle_tol),
+    ):
         if val is not None:
             over[key] = val
     cfg = merge(cfg, over, "options")

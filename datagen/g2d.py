@@ -143,7 +143,9 @@ def read_pose_list(root: str | Path) -> list[Capture]:
             if not all(math.isfinite(v) for v in vals):
                 raise ValueError
         except ValueError:
-            raise InputError(f"{pose_file}:{n}: expected '<img> cx cy cz rx ry rz', got {line.strip()[:80]!r}") from None
+            raise InputError(
+                f"{pose_file}:{n}: expected '<img> cx cy cz rx ry rz', got {line.strip()[:80]!r}"
+            ) from None
         img = _resolve_image(root, parts[0])
         if not img.is_file():
             raise InputError(f"{img}: capture listed in {pose_file.name}:{n} not found")

@@ -22,8 +22,18 @@ from hybridpoint.geometry.homography import perspective_to_fisheye
 from hybridpoint.io import InputError, write_png_atomic
 
 # distinct RGB colours for the views (matplotlib's tab10)
-PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-           (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207), (127, 127, 127)]
+PALETTE = [
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (188, 189, 34),
+    (23, 190, 207),
+    (127, 127, 127),
+]
 GAP = 4  # pixels between tiles
 
 
@@ -42,10 +52,14 @@ def view_outline(camera, K, H, size, step: int = 4) -> np.ndarray:
     w, h = size
     xs, ys = np.arange(0, w, step, dtype=np.float64), np.arange(0, h, step, dtype=np.float64)
     xs, ys = np.r_[xs, w - 1], np.r_[ys, h - 1]
-    b = np.concatenate([
-        np.stack([xs, np.zeros_like(xs)], -1), np.stack([np.full_like(ys, w - 1), ys], -1),
-        np.stack([xs[::-1], np.full_like(xs, h - 1)], -1), np.stack([np.zeros_like(ys), ys[::-1]], -1),
-    ])
+    b = np.concatenate(
+        [
+            np.stack([xs, np.zeros_like(xs)], -1),
+            np.stack([np.full_like(ys, w - 1), ys], -1),
+            np.stack([xs[::-1], np.full_like(xs, h - 1)], -1),
+            np.stack([np.zeros_like(ys), ys[::-1]], -1),
+        ]
+    )
     return perspective_to_fisheye(b, camera, K, H)[0]
 
 
@@ -75,7 +89,7 @@ def hybrid_row(sample: dict, n_matches: int = 3, seed: int = 0) -> np.ndarray:
         cv2.polylines(sheet, [np.round(loop[ok] * 16).astype(np.int32)], True, color, 1, cv2.LINE_AA, shift=4)
         r, c = divmod(j, cols)
         x0, y0 = wf + GAP + c * (vw + GAP), r * (vh + GAP)
-        sheet[y0:y0 + vh, x0:x0 + vw] = _resize(_rgb(views[j]), vw, vh)
+        sheet[y0 : y0 + vh, x0 : x0 + vw] = _resize(_rgb(views[j]), vw, vh)
         cv2.rectangle(sheet, (x0, y0), (x0 + vw - 1, y0 + vh - 1), color, 2)
         # correspondences: random view pixels and the fisheye pixels they see
         x2 = rng.uniform([0.1 * w, 0.1 * h], [0.9 * w, 0.9 * h], size=(n_matches, 2))
@@ -112,7 +126,7 @@ def grid(tiles: list[np.ndarray], cols: int) -> np.ndarray:
     for i, t in enumerate(tiles):
         r, c = divmod(i, cols)
         t = t if t.shape[:2] == (h, w) else _resize(t, w, h)
-        sheet[r * (h + GAP):r * (h + GAP) + h, c * (w + GAP):c * (w + GAP) + w] = t
+        sheet[r * (h + GAP) : r * (h + GAP) + h, c * (w + GAP) : c * (w + GAP) + w] = t
     return sheet
 
 

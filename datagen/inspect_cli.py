@@ -11,8 +11,19 @@ from .inspect import inspect_set
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("set_dir", metavar="SET", type=click.Path(file_okay=False, path_type=str))
-@click.option("--out", default=None, type=click.Path(dir_okay=False, path_type=str), help="The contact sheet (PNG; default: <SET>-sheet.png beside the set).")
-@click.option("--n", "n", type=click.IntRange(min=1), default=None, help="Samples to show (default: 4 hybrid rows, 16 image tiles).")
+@click.option(
+    "--out",
+    default=None,
+    type=click.Path(dir_okay=False, path_type=str),
+    help="The contact sheet (PNG; default: <SET>-sheet.png beside the set).",
+)
+@click.option(
+    "--n",
+    "n",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Samples to show (default: 4 hybrid rows, 16 image tiles).",
+)
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the correspondences drawn.")
 def inspect_cmd(set_dir, out, n, seed):
     """Draw a contact sheet of a shard set, to check its geometry by eye.

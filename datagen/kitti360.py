@@ -78,8 +78,11 @@ from hybridpoint.io import InputError, atomic_path, png_size, read_json, write_j
 from .provenance import write_sources
 
 # recorded in every output folder's sources.json, so the shards' data cards carry the licence
-KITTI360_SOURCE = {"name": "KITTI-360 (Liao, Xie, Geiger 2021)", "licence": "CC BY-NC-SA 3.0",
-                   "url": "https://www.cvlibs.net/datasets/kitti-360/"}
+KITTI360_SOURCE = {
+    "name": "KITTI-360 (Liao, Xie, Geiger 2021)",
+    "licence": "CC BY-NC-SA 3.0",
+    "url": "https://www.cvlibs.net/datasets/kitti-360/",
+}
 
 FISHEYE_CAMERAS = ("image_02", "image_03")
 _IMAGE_RE = re.compile(r"^(\d{10})\.png$")
@@ -104,7 +107,7 @@ class Kitti360Config:
     content_weight: float = 0.0  # weight of the thumbnail distance (0..2); > 0 reads the held-out images
     link: bool = True  # hard-link images when possible (else copy)
 
-    def validate(self) -> "Kitti360Config":
+    def validate(self) -> Kitti360Config:
         if self.sampling not in ("distance", "stride"):
             raise InputError(f"--sampling: expected distance or stride, got {self.sampling!r}")
         if self.split not in ("fraction", "sequence"):
@@ -159,8 +162,15 @@ class Report:
     def entries(self) -> list[dict]:
         out = []
         for (seq, cam, reason), frames in sorted(self.skipped.items()):
-            out.append({"sequence": seq, "camera": cam or None, "reason": reason, "count": len(frames),
-                        "frames": sorted(frames)[:50]})
+            out.append(
+                {
+                    "sequence": seq,
+                    "camera": cam or None,
+                    "reason": reason,
+                    "count": len(frames),
+                    "frames": sorted(frames)[:50],
+                }
+            )
         return out
 
     def lines(self) -> list[str]:
@@ -404,8 +414,18 @@ def sample_sequence(root: Path, seq: str, cfg: Kitti360Config, report: Report) -
         posed = np.array(sorted(poses), dtype=np.int64)
         arc = travelled(posed, np.array([poses[f][[3, 7, 11]] for f in posed]).reshape(-1, 3))
         cand = np.array([f for f in posed if f < n_frames and any_image[f]], dtype=np.int64)
-        report.skip(seq, None, "no pose (distance sampling needs one)", [f for f in range(n_frames) if any_image[f] and f not in poses])
-        report.skip(seq, None, "has a pose but no image of any chosen camera", [f for f in posed if f < n_frames and not any_image[f]])
+        report.skip(
+            seq,
+            None,
+            "no pose (distance sampling needs one)",
+            [f for f in range(n_frames) if any_image[f] and f not in poses],
+        )
+        report.skip(
+            seq,
+            None,
+            "has a pose but no image of any chosen camera",
+            [f for f in posed if f < n_frames and not any_image[f]],
+        )
         frames = select_by_distance(cand, posed, arc, cfg.min_distance)
     locs = []
     for f in frames:
@@ -413,9 +433,15 @@ def sample_sequence(root: Path, seq: str, cfg: Kitti360Config, report: Report) -
             if f not in images[cam]:
                 report.skip(seq, cam, "image missing at a selected frame (the other cameras' images are kept)", [f])
         pose = poses.get(f)
-        locs.append(Location(seq, f, None if pose is None else tuple(float(v) for v in pose),
-                             {cam: images[cam][f] for cam in cfg.cameras if f in images[cam]},
-                             {cam: stamps[cam][f] if stamps[cam] and f < len(stamps[cam]) else None for cam in cfg.cameras}))
+        locs.append(
+            Location(
+                seq,
+                f,
+                None if pose is None else tuple(float(v) for v in pose),
+                {cam: images[cam][f] for cam in cfg.cameras if f in images[cam]},
+                {cam: stamps[cam][f] if stamps[cam] and f < len(stamps[cam]) else None for cam in cfg.cameras},
+            )
+        )
     stats = {"frames": n_frames, "with_pose": sum(1 for f in poses if f < n_frames), "selected": len(locs)}
     return locs, stats
 
@@ -427,7 +453,9 @@ def choose_test(locs: list[Location], cfg: Kitti360Config, report: Report) -> di
         pool = [l for l in locs if l.held_out and cam in l.images]
         unposed = [l for l in pool if l.pose is None]
         for l in unposed:
-            report.skip(l.sequence, cam, "held out but no pose: cannot enter the farthest-point test selection", [l.frame])
+            report.skip(
+                l.sequence, cam, "held out but no pose: cannot enter the farthest-point test selection", [l.frame]
+            )
         pool = [l for l in pool if l.pose is not None]
         if len(pool) < k:
             report.notes.append(f"{cam}: only {len(pool)} held-out images for {k} test images: all kept")
@@ -457,12 +485,22 @@ def place_file(src: Path, dst: Path, link: bool) -> bool:
 
 
 def _manifest_line(loc: Location, camera: str, split: str) -> dict:
-    return {"image": f"images/{loc.name}.png", "id": f"{loc.source}/{camera}", "source": loc.source, "split": split,
-            "sequence": loc.sequence, "frame": loc.frame, "timestamp": loc.timestamps.get(camera),
-            "pose": None if loc.pose is None else list(loc.pose), "camera": camera}
+    return {
+        "image": f"images/{loc.name}.png",
+        "id": f"{loc.source}/{camera}",
+        "source": loc.source,
+        "split": split,
+        "sequence": loc.sequence,
+        "frame": loc.frame,
+        "timestamp": loc.timestamps.get(camera),
+        "pose": None if loc.pose is None else list(loc.pose),
+        "camera": camera,
+    }
 
 
-def _write_folder(folder: Path, items: list[tuple[Location, str]], camera_json: dict | None, split: str, link: bool, bar) -> int:
+def _write_folder(
+    folder: Path, items: list[tuple[Location, str]], camera_json: dict | None, split: str, link: bool, bar
+) -> int:
     """Images + manifest.jsonl (+ camera.json) of one output folder; number of hard links."""
     (folder / "images").mkdir(parents=True, exist_ok=True)
     for tmp in [*folder.glob(".*.tmp*"), *(folder / "images").glob(".*.tmp*")]:  # left by an interrupted run
@@ -480,7 +518,9 @@ def _write_folder(folder: Path, items: list[tuple[Location, str]], camera_json: 
     return linked
 
 
-def _check_sizes(items: list[tuple[Location, str]], size: tuple[int, int], report: Report) -> list[tuple[Location, str]]:
+def _check_sizes(
+    items: list[tuple[Location, str]], size: tuple[int, int], report: Report
+) -> list[tuple[Location, str]]:
     keep = []
     for loc, cam in items:
         got = png_size(loc.images[cam])
@@ -502,12 +542,16 @@ def plan_folders(root: Path, cfg: Kitti360Config, cameras: dict, report: Report)
     folders: dict[str, list[tuple[Location, str]]] = {}
     for cam in cfg.cameras:
         size = (cameras[cam].width, cameras[cam].height)
-        folders[f"{cam}/train"] = _check_sizes([(l, cam) for l in locs if not l.held_out and cam in l.images], size, report)
+        folders[f"{cam}/train"] = _check_sizes(
+            [(l, cam) for l in locs if not l.held_out and cam in l.images], size, report
+        )
         folders[f"{cam}/test"] = _check_sizes([(l, cam) for l in test[cam]], size, report)
     if not any(folders.values()):
         for line in report.lines():
             print(f"kitti360: {line}", file=sys.stderr)
-        raise InputError(f"{root}: nothing usable remains ({len(locs)} locations selected, no fisheye image left; see the lines above)")
+        raise InputError(
+            f"{root}: nothing usable remains ({len(locs)} locations selected, no fisheye image left; see the lines above)"
+        )
     if cfg.perspective:
         folders.update(_perspective_folders(root, locs, test, cfg.perspective, report))
     return locs, stats, folders
@@ -539,7 +583,12 @@ def subsample_kitti360(root: str | Path, out: str | Path, cfg: Kitti360Config, p
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "config.json", config)
     linked = 0
-    bar = tqdm(total=sum(len(v) for v in folders.values()), desc="kitti360 images", unit="img", disable=None if progress else True)
+    bar = tqdm(
+        total=sum(len(v) for v in folders.values()),
+        desc="kitti360 images",
+        unit="img",
+        disable=None if progress else True,
+    )
     try:
         for name, items in folders.items():
             cam, split = name.split("/")
@@ -584,7 +633,9 @@ def report_lines(result: dict) -> list[str]:
     """The human summary of a report dict (the CLI prints it on stderr)."""
     lines = []
     for seq, st in result["sequences"].items():
-        lines.append(f"{seq}: {st['frames']} frames, {st['with_pose']} with pose, {st['selected']} locations selected, {st['held_out']} held out")
+        lines.append(
+            f"{seq}: {st['frames']} frames, {st['with_pose']} with pose, {st['selected']} locations selected, {st['held_out']} held out"
+        )
     lines += _skip_lines(result["skipped"]) + result["notes"]
     lines.append("written: " + ", ".join(f"{k} {v}" for k, v in result["folders"].items()))
     return lines

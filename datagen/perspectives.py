@@ -123,7 +123,9 @@ def read_fisheye_folder(folder: str | Path, check_sizes: bool = True) -> tuple[C
         for e in entries:
             w, h = image_size(folder / e.image)
             if (w, h) != (camera.width, camera.height):
-                raise InputError(f"{folder / e.image}: image is {w}x{h}, camera.json says {camera.width}x{camera.height}")
+                raise InputError(
+                    f"{folder / e.image}: image is {w}x{h}, camera.json says {camera.width}x{camera.height}"
+                )
     return camera, entries
 
 
@@ -132,7 +134,9 @@ def _unit_hash(*parts) -> float:
     return int.from_bytes(h[:8], "big") / 2.0**64
 
 
-def split_entries(entries: list[FisheyeEntry], seed: int, test_fraction: float, split: str, max_images: int = 0) -> list[FisheyeEntry]:
+def split_entries(
+    entries: list[FisheyeEntry], seed: int, test_fraction: float, split: str, max_images: int = 0
+) -> list[FisheyeEntry]:
     """The entries of one split, in manifest order.
 
     A location is in the test split when the first 8 bytes of sha256("<seed>:<source>"),
@@ -190,7 +194,9 @@ class HybridSampler:
         src_cam = camera_from_json(self.camera_json)
         src = to_gray_or_rgb(read_image(path, grayscale=not cfg.color), cfg.color)
         if (src.shape[1], src.shape[0]) != (src_cam.width, src_cam.height):
-            raise InputError(f"{path}: image is {src.shape[1]}x{src.shape[0]}, camera.json says {src_cam.width}x{src_cam.height}")
+            raise InputError(
+                f"{path}: image is {src.shape[1]}x{src.shape[0]}, camera.json says {src_cam.width}x{src_cam.height}"
+            )
         w, h = cfg.size
         cam = src_cam.resized(w, h)
         stored = resize_area(src, (w, h))
@@ -233,7 +239,11 @@ def list_images(folder: str | Path) -> list[str]:
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: not a folder")
-    files = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
+    files = sorted(
+        p.relative_to(folder).as_posix()
+        for p in folder.rglob("*")
+        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
+    )
     if not files:
         raise InputError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
     return files
@@ -245,10 +255,10 @@ def center_crop_to_aspect(img: np.ndarray, aspect: float) -> np.ndarray:
     if w / h > aspect:
         cw = max(1, int(round(h * aspect)))
         x0 = (w - cw) // 2
-        return img[:, x0:x0 + cw]
+        return img[:, x0 : x0 + cw]
     ch = max(1, int(round(w / aspect)))
     y0 = (h - ch) // 2
-    return img[y0:y0 + ch]
+    return img[y0 : y0 + ch]
 
 
 @dataclass(frozen=True)
@@ -357,9 +367,18 @@ def read_pairs(path: str | Path) -> list[Pair]:
         if (w, h) != (cam.width, cam.height):
             raise InputError(f"{where}: fisheye image is {w}x{h}, its camera says {cam.width}x{cam.height}")
         group = d.get("difficulty")
-        pairs.append(Pair(pid, str(base / d["fisheye"]), str(base / d["perspective"]), cam.to_json(),
-                          tuple(map(tuple, K.tolist())), tuple(map(tuple, R.tolist())),
-                          str(d.get("source") or pid), None if group is None else str(group)))
+        pairs.append(
+            Pair(
+                pid,
+                str(base / d["fisheye"]),
+                str(base / d["perspective"]),
+                cam.to_json(),
+                tuple(map(tuple, K.tolist())),
+                tuple(map(tuple, R.tolist())),
+                str(d.get("source") or pid),
+                None if group is None else str(group),
+            )
+        )
     if not pairs:
         raise InputError(f"{path}: no pairs")
     return pairs
@@ -427,8 +446,16 @@ def _input_facts(path: Path) -> dict:
     return {"name": path.name, "sha256": sha256_file(path)}
 
 
-def make_hybrid_set(input_dir: str | Path, out_dir: str | Path, cfg: PerspectivesConfig, samples_per_shard: int = 256,
-                    workers: int = 1, shard_index: int = 0, num_shards: int = 1, facts: dict | None = None) -> dict:
+def make_hybrid_set(
+    input_dir: str | Path,
+    out_dir: str | Path,
+    cfg: PerspectivesConfig,
+    samples_per_shard: int = 256,
+    workers: int = 1,
+    shard_index: int = 0,
+    num_shards: int = 1,
+    facts: dict | None = None,
+) -> dict:
     """sample-perspectives: the hybrid set (or one job-array slice of it) of a fisheye folder -> index."""
     from hybridpoint.shards import generate_set
 
@@ -448,22 +475,54 @@ def make_hybrid_set(input_dir: str | Path, out_dir: str | Path, cfg: Perspective
     config = {
         "generator": "sample-perspectives",
         "perspectives": to_dict(cfg),
-        "input": {"folder": input_dir.name, "camera": camera.to_dict(), "images": len(entries),
-                  "manifest_sha256": _input_facts(manifest)["sha256"] if manifest.is_file() else None},
+        "input": {
+            "folder": input_dir.name,
+            "camera": camera.to_dict(),
+            "images": len(entries),
+            "manifest_sha256": _input_facts(manifest)["sha256"] if manifest.is_file() else None,
+        },
     }
-    facts = {"name": f"{input_dir.name} hybrid set ({cfg.split})", "seeds": {"seed": cfg.seed},
-             "splits": {"split": cfg.split, "by": "source location (sha256 of seed and location id)",
-                        "test_fraction": cfg.test_fraction, "locations": len({e.source for e in entries})},
-             "notes": "source/group: difficulty by the largest angle between a view's principal ray and the "
-                      f"fisheye axis (edges {list(cfg.homography.group_edges_deg)} degrees).",
-             **card_facts(input_dir), **(facts or {})}
+    facts = {
+        "name": f"{input_dir.name} hybrid set ({cfg.split})",
+        "seeds": {"seed": cfg.seed},
+        "splits": {
+            "split": cfg.split,
+            "by": "source location (sha256 of seed and location id)",
+            "test_fraction": cfg.test_fraction,
+            "locations": len({e.source for e in entries}),
+        },
+        "notes": "source/group: difficulty by the largest angle between a view's principal ray and the "
+        f"fisheye axis (edges {list(cfg.homography.group_edges_deg)} degrees).",
+        **card_facts(input_dir),
+        **(facts or {}),
+    }
     sampler = HybridSampler(str(input_dir), tuple(entries), camera.to_json(), cfg)
-    return generate_set(out_dir, "hybrid", len(entries), sampler, config, samples_per_shard, workers,
-                        shard_index, num_shards, desc="fisheye images", card_writer=_card_writer(), card_facts=facts)
+    return generate_set(
+        out_dir,
+        "hybrid",
+        len(entries),
+        sampler,
+        config,
+        samples_per_shard,
+        workers,
+        shard_index,
+        num_shards,
+        desc="fisheye images",
+        card_writer=_card_writer(),
+        card_facts=facts,
+    )
 
 
-def make_images_set(input_dir: str | Path, out_dir: str | Path, cfg: ImagesConfig, samples_per_shard: int = 256,
-                    workers: int = 1, shard_index: int = 0, num_shards: int = 1, facts: dict | None = None) -> dict:
+def make_images_set(
+    input_dir: str | Path,
+    out_dir: str | Path,
+    cfg: ImagesConfig,
+    samples_per_shard: int = 256,
+    workers: int = 1,
+    shard_index: int = 0,
+    num_shards: int = 1,
+    facts: dict | None = None,
+) -> dict:
     """pack-images: an images set of the photos under a folder -> index."""
     from hybridpoint.config import to_dict
     from hybridpoint.shards import generate_set
@@ -472,14 +531,37 @@ def make_images_set(input_dir: str | Path, out_dir: str | Path, cfg: ImagesConfi
     files = list_images(input_dir)
     out_dir = check_output(out_dir)
     listing = hashlib.sha256("\n".join(files).encode("utf-8")).hexdigest()
-    config = {"generator": "pack-images", "images": to_dict(cfg), "input": {"folder": input_dir.name, "files": len(files), "listing_sha256": listing}}
-    return generate_set(out_dir, "images", len(files), ImageSampler(str(input_dir), tuple(files), cfg), config,
-                        samples_per_shard, workers, shard_index, num_shards, desc="images",
-                        card_writer=_card_writer(), card_facts={"name": f"{input_dir.name} images", **card_facts(input_dir), **(facts or {})})
+    config = {
+        "generator": "pack-images",
+        "images": to_dict(cfg),
+        "input": {"folder": input_dir.name, "files": len(files), "listing_sha256": listing},
+    }
+    return generate_set(
+        out_dir,
+        "images",
+        len(files),
+        ImageSampler(str(input_dir), tuple(files), cfg),
+        config,
+        samples_per_shard,
+        workers,
+        shard_index,
+        num_shards,
+        desc="images",
+        card_writer=_card_writer(),
+        card_facts={"name": f"{input_dir.name} images", **card_facts(input_dir), **(facts or {})},
+    )
 
 
-def make_pairs_set(pairs_file: str | Path, out_dir: str | Path, cfg: PairsConfig, samples_per_shard: int = 256,
-                   workers: int = 1, shard_index: int = 0, num_shards: int = 1, facts: dict | None = None) -> dict:
+def make_pairs_set(
+    pairs_file: str | Path,
+    out_dir: str | Path,
+    cfg: PairsConfig,
+    samples_per_shard: int = 256,
+    workers: int = 1,
+    shard_index: int = 0,
+    num_shards: int = 1,
+    facts: dict | None = None,
+) -> dict:
     """pack-pairs: a hybrid set with K = 1, H = R_persp_from_fisheye, params NaN -> index."""
     from hybridpoint.config import to_dict
     from hybridpoint.shards import generate_set
@@ -487,16 +569,35 @@ def make_pairs_set(pairs_file: str | Path, out_dir: str | Path, cfg: PairsConfig
     pairs_file = Path(pairs_file)
     pairs = read_pairs(pairs_file)
     # a shard stores one image size per dataset: native sizes must agree across the pairs
-    for kind, size, paths in (("fisheye", cfg.fisheye_size, [p.fisheye for p in pairs]),
-                              ("perspective", cfg.perspective_size, [p.perspective for p in pairs])):
+    for kind, size, paths in (
+        ("fisheye", cfg.fisheye_size, [p.fisheye for p in pairs]),
+        ("perspective", cfg.perspective_size, [p.perspective for p in pairs]),
+    ):
         if not size:
             sizes = {image_size(Path(x)) for x in paths}
             if len(sizes) > 1:
-                raise InputError(f"{pairs_file}: the {kind} images have different sizes {sorted(sizes)}; "
-                                 f"pass --{kind}-size WxH to store them at one size")
+                raise InputError(
+                    f"{pairs_file}: the {kind} images have different sizes {sorted(sizes)}; "
+                    f"pass --{kind}-size WxH to store them at one size"
+                )
     out_dir = check_output(out_dir)
     with_groups = any(p.difficulty is not None for p in pairs)
-    config = {"generator": "pack-pairs", "pairs": to_dict(cfg), "input": {"file": pairs_file.name, "pairs": len(pairs), "sha256": _input_facts(pairs_file)["sha256"]}}
-    return generate_set(out_dir, "hybrid", len(pairs), PairSampler(tuple(pairs), cfg, with_groups), config,
-                        samples_per_shard, workers, shard_index, num_shards, desc="pairs",
-                        card_writer=_card_writer(), card_facts={"name": f"{pairs_file.stem} real pairs", **(facts or {})})
+    config = {
+        "generator": "pack-pairs",
+        "pairs": to_dict(cfg),
+        "input": {"file": pairs_file.name, "pairs": len(pairs), "sha256": _input_facts(pairs_file)["sha256"]},
+    }
+    return generate_set(
+        out_dir,
+        "hybrid",
+        len(pairs),
+        PairSampler(tuple(pairs), cfg, with_groups),
+        config,
+        samples_per_shard,
+        workers,
+        shard_index,
+        num_shards,
+        desc="pairs",
+        card_writer=_card_writer(),
+        card_facts={"name": f"{pairs_file.stem} real pairs", **(facts or {})},
+    )

@@ -11,7 +11,9 @@ from hybridpoint.io import InputError
 
 @click.command("merge-index")
 @click.argument("set_dir", metavar="SET", type=click.Path(path_type=Path))
-@click.option("--no-check-digests", is_flag=True, help="Trust the digests the slices recorded (skip re-hashing every shard).")
+@click.option(
+    "--no-check-digests", is_flag=True, help="Trust the digests the slices recorded (skip re-hashing every shard)."
+)
 def merge_index_cmd(set_dir: Path, no_check_digests: bool):
     """Write SET/index.json (and DATACARD.md) after all slices of a job array are done.
 

@@ -74,10 +74,14 @@ class ShapesConfig:
     blur_sigma_max: float = 1.0  # final Gaussian blur, sigma uniform in [0, this] (pixels)
     clean: bool = False  # uniform background, no final blur: for tests and inspection
 
-    def validate(self) -> "ShapesConfig":
+    def validate(self) -> ShapesConfig:
         unknown = sorted(set(self.primitives) - set(PRIMITIVES))
         if unknown or not self.primitives:
-            raise InputError(f"--primitives: unknown {unknown} (known: {', '.join(PRIMITIVES)})" if unknown else "--primitives: empty")
+            raise InputError(
+                f"--primitives: unknown {unknown} (known: {', '.join(PRIMITIVES)})"
+                if unknown
+                else "--primitives: empty"
+            )
         if self.width < 32 or self.height < 32:
             raise InputError(f"--size: images must be at least 32x32, got {self.width}x{self.height}")
         if not 1 <= self.supersample <= 8:
@@ -87,7 +91,9 @@ class ShapesConfig:
         d = self.min_contrast + self.background_range // 2
         if self.min_contrast < 10 or self.background_range < 0 or 2 * d + 2 * self.min_contrast > 255:
             # three colours must fit pairwise min_contrast apart, each d from the background mean
-            raise InputError(f"min_contrast={self.min_contrast}, background_range={self.background_range}: need 2 (min_contrast + range/2) + 2 min_contrast <= 255")
+            raise InputError(
+                f"min_contrast={self.min_contrast}, background_range={self.background_range}: need 2 (min_contrast + range/2) + 2 min_contrast <= 255"
+            )
         return self
 
 
@@ -146,7 +152,18 @@ class _Canvas:
         c = self._fix(center)
         ax = np.round(np.asarray(axes, np.float64) * self.s * (1 << _SHIFT)).astype(int)
         for img, v in ((self.color, int(color)), (self.cover, 255)):
-            cv2.ellipse(img, (int(c[0]), int(c[1])), (int(ax[0]), int(ax[1])), float(angle_deg), 0, 360, v, -1, cv2.LINE_8, _SHIFT)
+            cv2.ellipse(
+                img,
+                (int(c[0]), int(c[1])),
+                (int(ax[0]), int(ax[1])),
+                float(angle_deg),
+                0,
+                360,
+                v,
+                -1,
+                cv2.LINE_8,
+                _SHIFT,
+            )
 
     def composite(self, background: np.ndarray) -> np.ndarray:
         size = (self.w, self.h)
@@ -383,7 +400,9 @@ def _ellipses(rng, cv: _Canvas, pal: _Palette, cfg) -> np.ndarray:
         ang = rng.uniform(0, 180)
         ci = np.round(c * 16).astype(int)
         ax = (int(round(a * 16)), int(round(b * 16)))
-        if occ.try_add(lambda m: cv2.ellipse(m, (int(ci[0]), int(ci[1])), ax, float(ang), 0, 360, 255, -1, cv2.LINE_8, 4)):
+        if occ.try_add(
+            lambda m: cv2.ellipse(m, (int(ci[0]), int(ci[1])), ax, float(ang), 0, 360, 255, -1, cv2.LINE_8, 4)
+        ):
             cv.ellipse(c, (a, b), ang, pal.one())
     return np.zeros((0, 2))
 
@@ -585,8 +604,16 @@ class ShapesSampler:
 _WORKER_THREADS_SET = False
 
 
-def make_shapes_set(out_dir, cfg: ShapesConfig, count: int, samples_per_shard: int = 1024, workers: int = 1,
-                    shard_index: int = 0, num_shards: int = 1, facts: dict | None = None) -> dict:
+def make_shapes_set(
+    out_dir,
+    cfg: ShapesConfig,
+    count: int,
+    samples_per_shard: int = 1024,
+    workers: int = 1,
+    shard_index: int = 0,
+    num_shards: int = 1,
+    facts: dict | None = None,
+) -> dict:
     """synthetic-shapes: the ``shapes`` shard set of ``count`` samples (or one job-array slice) -> index."""
     from hybridpoint.config import to_dict
     from hybridpoint.shards import generate_set
@@ -600,12 +627,24 @@ def make_shapes_set(out_dir, cfg: ShapesConfig, count: int, samples_per_shard: i
     facts = {
         "name": f"synthetic shapes ({count} images)",
         "summary": "Geometric primitives over blurred textured backgrounds with their unambiguous corners and "
-                   "junctions, for detector pre-training (paper 3.3; SuperPoint's synthetic shapes).",
+        "junctions, for detector pre-training (paper 3.3; SuperPoint's synthetic shapes).",
         "licence": "MIT, like the generator (drawn from scratch, no third-party images)",
         "seeds": {"seed": cfg.seed, "per_sample": "numpy default_rng([seed, index])"},
         "notes": "Primitive of sample i: primitives[i % len(primitives)]. Keypoints (x, y) with the centre of "
-                 "pixel (0, 0) at (0, 0); ellipses and gaussian_noise have none.",
+        "pixel (0, 0) at (0, 0); ellipses and gaussian_noise have none.",
         **(facts or {}),
     }
-    return generate_set(out_dir, "shapes", count, ShapesSampler(cfg), config, samples_per_shard, workers,
-                        shard_index, num_shards, desc="shapes", card_writer=write_card, card_facts=facts)
+    return generate_set(
+        out_dir,
+        "shapes",
+        count,
+        ShapesSampler(cfg),
+        config,
+        samples_per_shard,
+        workers,
+        shard_index,
+        num_shards,
+        desc="shapes",
+        card_writer=write_card,
+        card_facts=facts,
+    )

@@ -40,14 +40,14 @@ class HomographyRanges:
     ranges of ``HomographyConfig`` used to sample hybrid views.
     """
 
-    rotation_deg: float = 25.0                  # in-plane rotation a (H_R), degrees
-    scale: tuple[float, float] = (0.8, 1.25)    # sx, sy (H_s), each drawn log-uniformly from this interval
-    aspect: float = 0.1                         # |log(sx / sy)| <= aspect: keeps the two scales close
-    skew: float = 0.05                          # kx, ky (H_k)
-    perspective: float = 0.2                    # hx, hy (H_h), the projective row
-    translation: float = 0.2                    # tx, ty (H_T), in half image sizes
-    min_overlap: float = 0.6                    # reject draws whose warped image sees less of the original
-    max_tries: int = 100                        # rejection-sampling bound per homography
+    rotation_deg: float = 25.0  # in-plane rotation a (H_R), degrees
+    scale: tuple[float, float] = (0.8, 1.25)  # sx, sy (H_s), each drawn log-uniformly from this interval
+    aspect: float = 0.1  # |log(sx / sy)| <= aspect: keeps the two scales close
+    skew: float = 0.05  # kx, ky (H_k)
+    perspective: float = 0.2  # hx, hy (H_h), the projective row
+    translation: float = 0.2  # tx, ty (H_T), in half image sizes
+    min_overlap: float = 0.6  # reject draws whose warped image sees less of the original
+    max_tries: int = 100  # rejection-sampling bound per homography
 
     def __post_init__(self):
         lo, hi = self.scale
@@ -59,23 +59,29 @@ class HomographyRanges:
 
 @dataclass
 class AdaptationConfig:
-    num_homographies: int = 100     # N warps per image (paper: 100)
-    include_identity: bool = True   # the first warp is the identity (the image itself, as SuperPoint)
-    seed: int = 0                   # homography draws: default_rng([seed, sample index in the set, view])
+    num_homographies: int = 100  # N warps per image (paper: 100)
+    include_identity: bool = True  # the first warp is the identity (the image itself, as SuperPoint)
+    seed: int = 0  # homography draws: default_rng([seed, sample index in the set, view])
     homography: HomographyRanges = field(default_factory=HomographyRanges)
-    chunk: int = 0                  # warped views per detector forward (bounds memory); 0 = auto: 64 on GPU,
-                                    # 2 on CPU (small batches stay in cache; bench/adaptation.py --chunk)
-    images_per_batch: int = 4       # images adapted together (their B x N warps are chunked as above)
-    nms_radius: int = 4             # non-maximum suppression radius, pixels
-    threshold: float = 0.015        # minimum averaged score of a keypoint
-    max_keypoints: int = 512        # M: keypoints kept per image (top-k by score), label rows
-    border: int = 4                 # ignore detections this close to the image / valid-mask edge, pixels
-    device: str = "auto"            # "auto" = cuda if available, else cpu
-    amp: bool = True                # bf16 autocast for the detector on GPU (ignored on CPU)
+    chunk: int = 0  # warped views per detector forward (bounds memory); 0 = auto: 64 on GPU,
+    # 2 on CPU (small batches stay in cache; bench/adaptation.py --chunk)
+    images_per_batch: int = 4  # images adapted together (their B x N warps are chunked as above)
+    nms_radius: int = 4  # non-maximum suppression radius, pixels
+    threshold: float = 0.015  # minimum averaged score of a keypoint
+    max_keypoints: int = 512  # M: keypoints kept per image (top-k by score), label rows
+    border: int = 4  # ignore detections this close to the image / valid-mask edge, pixels
+    device: str = "auto"  # "auto" = cuda if available, else cpu
+    amp: bool = True  # bf16 autocast for the detector on GPU (ignored on CPU)
 
     def __post_init__(self):
-        for name, lo in (("num_homographies", 1), ("chunk", 0), ("images_per_batch", 1), ("nms_radius", 0),
-                         ("max_keypoints", 1), ("border", 0)):
+        for name, lo in (
+            ("num_homographies", 1),
+            ("chunk", 0),
+            ("images_per_batch", 1),
+            ("nms_radius", 0),
+            ("max_keypoints", 1),
+            ("border", 0),
+        ):
             if getattr(self, name) < lo:
                 raise InputError(f"adaptation config: {name} must be >= {lo}, got {getattr(self, name)}")
         if self.device not in ("auto", "cpu", "cuda"):
@@ -85,6 +91,7 @@ class AdaptationConfig:
 
 
 # -- homographies -------------------------------------------------------------------------
+
 
 def _draw_params(rng: np.random.Generator, r: HomographyRanges) -> np.ndarray:
     """One draw of (a, sx, sy, kx, ky, hx, hy, tx, ty); a in radians."""
@@ -109,8 +116,9 @@ def _overlap(H: np.ndarray, n: int = 16) -> float:
     return float(np.mean((z > 0) & np.all(np.abs(xy) <= 1, axis=1)))
 
 
-def sample_adaptation_homographies(rng: np.random.Generator, n: int, ranges: HomographyRanges,
-                                   include_identity: bool = True) -> np.ndarray:
+def sample_adaptation_homographies(
+    rng: np.random.Generator, n: int, ranges: HomographyRanges, include_identity: bool = True
+) -> np.ndarray:
     """(n, 3, 3) float64 homographies in normalised image coordinates (original -> warped).
 
     Each is H = H_R H_s H_k H_h H_T from :func:`compose_homography`, redrawn until the
@@ -128,8 +136,10 @@ def sample_adaptation_homographies(rng: np.random.Generator, n: int, ranges: Hom
             if _overlap(H) >= ranges.min_overlap:
                 break
         else:
-            raise InputError(f"adaptation homography ranges: no draw in {ranges.max_tries} tries keeps "
-                             f"{ranges.min_overlap:.0%} of the image in view (narrow the ranges)")
+            raise InputError(
+                f"adaptation homography ranges: no draw in {ranges.max_tries} tries keeps "
+                f"{ranges.min_overlap:.0%} of the image in view (narrow the ranges)"
+            )
         out[j] = H / H[2, 2]
     return out
 
@@ -146,13 +156,14 @@ def pixel_homography(H: np.ndarray, width: int, height: int) -> np.ndarray:
 
 # -- warping on the device --------------------------------------------------------------
 
+
 def _grid(Hs: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Sampling grids (B, H, W, 2) for grid_sample: output pixel u -> Hs[b] u (normalised)."""
     dev, dt = Hs.device, Hs.dtype
     ys = (torch.arange(height, device=dev, dtype=dt) + 0.5) / height * 2 - 1
     xs = (torch.arange(width, device=dev, dtype=dt) + 0.5) / width * 2 - 1
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-    pts = torch.stack([gx, gy, torch.ones_like(gx)], -1)            # (H, W, 3)
+    pts = torch.stack([gx, gy, torch.ones_like(gx)], -1)  # (H, W, 3)
     m = torch.einsum("bij,hwj->bhwi", Hs, pts)
     z = m[..., 2:]
     # points at or behind the horizon of the homography map far outside the image
@@ -196,8 +207,9 @@ def _inside_box(grid: torch.Tensor, border: int) -> torch.Tensor:
     return ok.to(grid.dtype)[:, None]
 
 
-def adapt_heatmaps(heatmap_fn, images: torch.Tensor, masks: torch.Tensor | None, Hs: torch.Tensor,
-                   cfg: AdaptationConfig) -> torch.Tensor:
+def adapt_heatmaps(
+    heatmap_fn, images: torch.Tensor, masks: torch.Tensor | None, Hs: torch.Tensor, cfg: AdaptationConfig
+) -> torch.Tensor:
     """Averaged heatmaps of Homographic Adaptation.
 
     Args:
@@ -223,8 +235,8 @@ def adapt_heatmaps(heatmap_fn, images: torch.Tensor, masks: torch.Tensor | None,
     total = torch.zeros(B, h, w, device=images.device, dtype=torch.float32)
     count = torch.zeros_like(total)
     for s in range(0, B * N, chunk):
-        idx = owner[s: s + chunk]
-        H = flat_H[s: s + chunk]
+        idx = owner[s : s + chunk]
+        H = flat_H[s : s + chunk]
         fwd = _grid(torch.linalg.inv(H).float(), h, w)  # warped pixel -> source position
         warped = F.grid_sample(images[idx], fwd, mode="bilinear", padding_mode="zeros", align_corners=False)
         if masks is None:
@@ -233,8 +245,10 @@ def adapt_heatmaps(heatmap_fn, images: torch.Tensor, masks: torch.Tensor | None,
             valid = F.grid_sample(masks[idx], fwd, mode="nearest", padding_mode="zeros", align_corners=False)
             valid = _erode(valid, cfg.border)
         heat = heatmap_fn(warped).float().unsqueeze(1) * valid
-        back = _grid(H.float(), h, w)                   # original pixel -> warped position
-        both = F.grid_sample(torch.cat([heat, valid], 1), back, mode="bilinear", padding_mode="zeros", align_corners=False)
+        back = _grid(H.float(), h, w)  # original pixel -> warped position
+        both = F.grid_sample(
+            torch.cat([heat, valid], 1), back, mode="bilinear", padding_mode="zeros", align_corners=False
+        )
         total.index_add_(0, idx, both[:, 0])
         count.index_add_(0, idx, both[:, 1])
     # the original valid region, eroded, bounds where labels may lie
@@ -246,6 +260,7 @@ def adapt_heatmaps(heatmap_fn, images: torch.Tensor, masks: torch.Tensor | None,
 
 
 # -- labelling images ---------------------------------------------------------------------
+
 
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
@@ -277,8 +292,14 @@ def homographies_for(sample_index: int, view: int, cfg: AdaptationConfig) -> np.
     return sample_adaptation_homographies(rng, cfg.num_homographies, cfg.homography, cfg.include_identity)
 
 
-def label_images(heatmap_fn, images: np.ndarray, masks: np.ndarray | None, Hs: np.ndarray,
-                 cfg: AdaptationConfig, device: torch.device) -> np.ndarray:
+def label_images(
+    heatmap_fn,
+    images: np.ndarray,
+    masks: np.ndarray | None,
+    Hs: np.ndarray,
+    cfg: AdaptationConfig,
+    device: torch.device,
+) -> np.ndarray:
     """Homographic Adaptation of a batch of same-size images -> (B, M, 3) label rows.
 
     Args:
@@ -296,8 +317,14 @@ def label_images(heatmap_fn, images: np.ndarray, masks: np.ndarray | None, Hs: n
     img = torch.from_numpy(np.ascontiguousarray(images)).to(device).float().div_(255.0)[:, None]
     m = None if masks is None else torch.from_numpy(np.ascontiguousarray(masks)).to(device).float()[:, None]
     heat = adapt_heatmaps(heatmap_fn, img, m, torch.from_numpy(Hs).to(device), cfg)
-    picked = select_keypoints(heat, threshold=cfg.threshold, max_keypoints=cfg.max_keypoints, nms_radius=cfg.nms_radius,
-                              border=cfg.border, valid_mask=None if m is None else m[:, 0] > 0)
+    picked = select_keypoints(
+        heat,
+        threshold=cfg.threshold,
+        max_keypoints=cfg.max_keypoints,
+        nms_radius=cfg.nms_radius,
+        border=cfg.border,
+        valid_mask=None if m is None else m[:, 0] > 0,
+    )
     return np.stack([pad_keypoints(k.cpu().numpy(), s.cpu().numpy(), cfg.max_keypoints) for k, s in picked])
 
 
@@ -338,7 +365,7 @@ def _label_samples(heatmap_fn, kind: str, samples: list[dict], ids: list[int], c
     masks = _masks_of([s["fisheye/camera"] for s in samples])
     Hs = np.stack([homographies_for(i, 0, cfg) for i in ids])
     fe_labels = label_images(heatmap_fn, fe, masks, Hs, cfg, device)
-    views = np.stack([s["perspective/image"] for s in samples])          # (B, K, h, w)
+    views = np.stack([s["perspective/image"] for s in samples])  # (B, K, h, w)
     B, K = views.shape[:2]
     Hv = np.stack([homographies_for(i, 1 + k, cfg) for i in ids for k in range(K)])
     pv = label_images(heatmap_fn, views.reshape(B * K, *views.shape[2:]), None, Hv, cfg, device)
@@ -362,7 +389,9 @@ def label_set(checkpoint: str | Path, set_dir: str | Path, out_dir: str | Path, 
 
     shards = ShardSet(set_dir)
     if shards.kind not in ("images", "hybrid"):
-        raise InputError(f"{set_dir}: Homographic Adaptation labels images or hybrid sets, this is a '{shards.kind}' set")
+        raise InputError(
+            f"{set_dir}: Homographic Adaptation labels images or hybrid sets, this is a '{shards.kind}' set"
+        )
     out_dir = Path(out_dir)
     digest = sha256_file(checkpoint)
     config = to_dict(cfg)

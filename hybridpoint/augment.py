@@ -16,13 +16,13 @@ import numpy as np
 
 @dataclass
 class AugmentConfig:
-    enabled: bool = True            # false: images pass through unchanged (evaluation, tests)
-    blur_prob: float = 0.3          # probability of a Gaussian blur (paper: "random Gaussian blur")
-    blur_sigma: tuple[float, float] = (0.3, 1.5)   # blur sigma range, pixels
-    brightness_prob: float = 0.5    # probability of a brightness change (paper: "random brightness")
-    brightness_delta: float = 0.2   # additive brightness offset drawn from [-delta, delta], image in [0, 1]
-    contrast: tuple[float, float] = (0.8, 1.2)     # multiplicative gain range applied with the brightness change
-    noise_prob: float = 0.3         # probability of additive Gaussian noise
+    enabled: bool = True  # false: images pass through unchanged (evaluation, tests)
+    blur_prob: float = 0.3  # probability of a Gaussian blur (paper: "random Gaussian blur")
+    blur_sigma: tuple[float, float] = (0.3, 1.5)  # blur sigma range, pixels
+    brightness_prob: float = 0.5  # probability of a brightness change (paper: "random brightness")
+    brightness_delta: float = 0.2  # additive brightness offset drawn from [-delta, delta], image in [0, 1]
+    contrast: tuple[float, float] = (0.8, 1.2)  # multiplicative gain range applied with the brightness change
+    noise_prob: float = 0.3  # probability of additive Gaussian noise
     noise_sigma: tuple[float, float] = (0.0, 0.03)  # noise standard deviation range, image in [0, 1]
 
 

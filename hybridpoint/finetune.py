@@ -45,8 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import InputError, atomic_path, write_json_atomic
 from .geometry.warp import down_coords, up_coords, upsample
+from .io import InputError, atomic_path, write_json_atomic
 from .models.hybrid_aliked import InferenceConfig
 from .models.inference import CHECKPOINT_FORMAT
 
@@ -62,7 +62,12 @@ class FinetuneConfig:
     warmup: int = 20
     num_points: int = 200  # view keypoints per view and step
     views_per_step: int = 2  # views of the sample used per step (seeded choice; 0 = all)
-    frozen: tuple = ("block1", "block2", "conv1", "conv2")  # modules kept at their initial weights (full/half resolution: most of the cost)
+    frozen: tuple = (
+        "block1",
+        "block2",
+        "conv1",
+        "conv2",
+    )  # modules kept at their initial weights (full/half resolution: most of the cost)
     fisheye_negatives: int = 400  # student fisheye detections used as extra negatives
     temperature: float = 0.05
     negative_radius: float = 4.0  # view pixels
@@ -90,7 +95,9 @@ def _load_init(net, cfg: FinetuneConfig):
         state = state["model"]
     missing, unexpected = net.load_state_dict(state, strict=False)
     if missing or unexpected:
-        raise InputError(f"{path}: weights do not fit {cfg.variant} (missing {missing[:3]}, unexpected {unexpected[:3]})")
+        raise InputError(
+            f"{path}: weights do not fit {cfg.variant} (missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )
     return str(path)
 
 
@@ -196,7 +203,13 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
     l_keep = ((score_v - score_v_t) ** 2).mean()
     l_desc = torch.stack(desc_losses).mean() if desc_losses else fmap_f.sum() * 0
     loss = cfg.desc_weight * l_desc + cfg.det_weight * l_det + cfg.keep_weight * l_keep
-    return loss, {"loss": loss.item(), "desc": l_desc.item(), "det": l_det.item(), "keep": l_keep.item(), "positives": npos}
+    return loss, {
+        "loss": loss.item(),
+        "desc": l_desc.item(),
+        "det": l_det.item(),
+        "keep": l_keep.item(),
+        "positives": npos,
+    }
 
 
 def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, progress: bool = True) -> Path:
@@ -234,7 +247,9 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, pro
             raise InputError(f"finetune: frozen: {cfg.variant} has no module {name!r}")
         for p in getattr(student, name).parameters():
             p.requires_grad_(False)
-    opt = torch.optim.Adam([p for p in student.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.Adam(
+        [p for p in student.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
+    )
 
     def lr_at(step):
         if step < cfg.warmup:
@@ -273,7 +288,12 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, pro
         done = step + 1
         if done % cfg.log_every == 0 or done == cfg.steps:
             n = cfg.log_every if done % cfg.log_every == 0 else done % cfg.log_every
-            rec = {"step": done, "lr": lr_at(step), "elapsed_s": round(time.time() - t0, 1), **{k: v / n for k, v in acc.items()}}
+            rec = {
+                "step": done,
+                "lr": lr_at(step),
+                "elapsed_s": round(time.time() - t0, 1),
+                **{k: v / n for k, v in acc.items()},
+            }
             log.write(json.dumps(rec) + "\n")
             log.flush()
             bar.set_postfix(desc=f"{rec['desc']:.3f}", det=f"{rec['det']:.4f}")
@@ -281,7 +301,9 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, pro
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
             model = HybridAliked(student, cfg.inference)
             with atomic_path(ckpt_path) as tmp:
-                torch.save({**model.checkpoint_dict(recipe=to_dict(cfg)), "optimizer": opt.state_dict(), "step": done}, tmp)
+                torch.save(
+                    {**model.checkpoint_dict(recipe=to_dict(cfg)), "optimizer": opt.state_dict(), "step": done}, tmp
+                )
     bar.close()
     log.close()
     return ckpt_path
@@ -290,8 +312,16 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, pro
 DEFAULT_THRESHOLDS = (0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3)
 
 
-def calibrate_threshold(checkpoint: str | Path, sets: list, out: str | Path, thresholds=DEFAULT_THRESHOLDS, limit: int = 0,
-                        min_correct_vs_sift: float = 1.2, half: bool = False, progress: bool = True) -> dict:
+def calibrate_threshold(
+    checkpoint: str | Path,
+    sets: list,
+    out: str | Path,
+    thresholds=DEFAULT_THRESHOLDS,
+    limit: int = 0,
+    min_correct_vs_sift: float = 1.2,
+    half: bool = False,
+    progress: bool = True,
+) -> dict:
     """Choose the detection threshold of a fine-tuned checkpoint on validation sets; write ``out``.
 
     MMS divides correct matches by every keypoint in the shared region, so the threshold
@@ -337,24 +367,63 @@ def calibrate_threshold(checkpoint: str | Path, sets: list, out: str | Path, thr
             tp, tf = view_mapping(cam, s["perspective/K"][k], s["perspective/H"][k], (w, h))
             for j, t in enumerate(ths):
                 a, b = feats[0][j], feats[1 + k][j]
-                v, *_ = metrics.pair_metrics(a["keypoints"], a["scores"], a["descriptors"], b["keypoints"], b["scores"], b["descriptors"],
-                                             tp, tf, (3.0,), False, 1000, 300)
+                v, *_ = metrics.pair_metrics(
+                    a["keypoints"],
+                    a["scores"],
+                    a["descriptors"],
+                    b["keypoints"],
+                    b["scores"],
+                    b["descriptors"],
+                    tp,
+                    tf,
+                    (3.0,),
+                    False,
+                    1000,
+                    300,
+                )
                 rows[t].append(v)
-            v, *_ = metrics.pair_metrics(sf[0].keypoints, sf[0].scores, sf[0].descriptors, sf[1 + k].keypoints, sf[1 + k].scores,
-                                         sf[1 + k].descriptors, tp, tf, (3.0,), False, 1000, 300)
+            v, *_ = metrics.pair_metrics(
+                sf[0].keypoints,
+                sf[0].scores,
+                sf[0].descriptors,
+                sf[1 + k].keypoints,
+                sf[1 + k].scores,
+                sf[1 + k].descriptors,
+                tp,
+                tf,
+                (3.0,),
+                False,
+                1000,
+                300,
+            )
             sift_rows.append(v)
     sift_correct = float(np.mean([r["correct@3"] for r in sift_rows]))
     table = []
     for t in ths:
         agg = metrics.aggregate(rows[t], (3.0,))
-        table.append({"threshold": t, "mms@3": agg["mms@3"], "correct@3": float(np.mean([r["correct@3"] for r in rows[t]])),
-                      "matches": agg["matches"]})
+        table.append(
+            {
+                "threshold": t,
+                "mms@3": agg["mms@3"],
+                "correct@3": float(np.mean([r["correct@3"] for r in rows[t]])),
+                "matches": agg["matches"],
+            }
+        )
     ok = [r for r in table if r["correct@3"] >= min_correct_vs_sift * sift_correct] or table
-    best = max(ok, key=lambda r: (r["mms@3"] or 0.0))
+    best = max(ok, key=lambda r: r["mms@3"] or 0.0)
     model.inference = dataclasses.replace(model.inference, threshold=best["threshold"])
-    result = {"checkpoint": str(checkpoint), "sets": [str(x) for x in sets], "pairs": len(sift_rows), "sift_correct@3": sift_correct,
-              "sift_mms@3": metrics.aggregate(sift_rows, (3.0,))["mms@3"], "min_correct_vs_sift": min_correct_vs_sift,
-              "table": table, "chosen": best["threshold"]}
-    extra = {"recipe": ck.get("recipe"), "calibration": result} if ck.get("recipe") is not None else {"calibration": result}
+    result = {
+        "checkpoint": str(checkpoint),
+        "sets": [str(x) for x in sets],
+        "pairs": len(sift_rows),
+        "sift_correct@3": sift_correct,
+        "sift_mms@3": metrics.aggregate(sift_rows, (3.0,))["mms@3"],
+        "min_correct_vs_sift": min_correct_vs_sift,
+        "table": table,
+        "chosen": best["threshold"],
+    }
+    extra = (
+        {"recipe": ck.get("recipe"), "calibration": result} if ck.get("recipe") is not None else {"calibration": result}
+    )
     model.save(out, half=half, **extra)
     return result

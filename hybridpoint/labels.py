@@ -71,8 +71,9 @@ def pad_keypoints(keypoints: np.ndarray, scores: np.ndarray, max_keypoints: int)
     return out
 
 
-def write_labels(path: str | Path, kind: str, arrays: dict[str, np.ndarray], source_sha256: str,
-                 detector: str, config: dict) -> Path:
+def write_labels(
+    path: str | Path, kind: str, arrays: dict[str, np.ndarray], source_sha256: str, detector: str, config: dict
+) -> Path:
     """Write one label file atomically (temporary name, renamed when complete).
 
     Args:
@@ -95,22 +96,21 @@ def write_labels(path: str | Path, kind: str, arrays: dict[str, np.ndarray], sou
         raise ValueError(f"{path}: datasets disagree on the sample count {sorted(counts)}")
     count = counts.pop()
     path = Path(path)
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = FORMAT
-            f.attrs["version"] = VERSION
-            f.attrs["kind"] = kind
-            f.attrs["count"] = count
-            f.attrs["source_sha256"] = source_sha256
-            f.attrs["detector"] = detector
-            f.attrs["config"] = json.dumps(config, sort_keys=True)
-            for name in names:
-                a = np.asarray(arrays[name], dtype=np.float32)
-                want = 4 if name == "perspective/keypoints" else 3
-                if a.ndim != want or a.shape[-1] != 3:
-                    raise ValueError(f"{path}: {name} must have {want} dimensions ending in 3, got {a.shape}")
-                chunks = (1,) + a.shape[1:] if count else None
-                f.create_dataset(name, data=a, chunks=chunks, compression="gzip" if count else None)
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["format"] = FORMAT
+        f.attrs["version"] = VERSION
+        f.attrs["kind"] = kind
+        f.attrs["count"] = count
+        f.attrs["source_sha256"] = source_sha256
+        f.attrs["detector"] = detector
+        f.attrs["config"] = json.dumps(config, sort_keys=True)
+        for name in names:
+            a = np.asarray(arrays[name], dtype=np.float32)
+            want = 4 if name == "perspective/keypoints" else 3
+            if a.ndim != want or a.shape[-1] != 3:
+                raise ValueError(f"{path}: {name} must have {want} dimensions ending in 3, got {a.shape}")
+            chunks = (1,) + a.shape[1:] if count else None
+            f.create_dataset(name, data=a, chunks=chunks, compression="gzip" if count else None)
     return path
 
 
@@ -128,16 +128,23 @@ def read_label_info(path: str | Path) -> LabelInfo:
         raise InputError(f"{path}: not a readable HDF5 file ({e})") from None
     if a.get("format") != FORMAT or int(a.get("version", -1)) != VERSION:
         raise InputError(f"{path}: not a {FORMAT} version {VERSION} file")
-    return LabelInfo(kind=str(a["kind"]), count=int(a["count"]), source_sha256=str(a["source_sha256"]),
-                     detector=str(a["detector"]), config=json.loads(a["config"]))
+    return LabelInfo(
+        kind=str(a["kind"]),
+        count=int(a["count"]),
+        source_sha256=str(a["source_sha256"]),
+        detector=str(a["detector"]),
+        config=json.loads(a["config"]),
+    )
 
 
 def check_labels(path: str | Path, source_sha256: str, kind: str | None = None, count: int | None = None) -> LabelInfo:
     """Refuse a label file that does not belong to the shard with digest ``source_sha256``."""
     info = read_label_info(path)
     if info.source_sha256 != source_sha256:
-        raise InputError(f"{path}: labels were made for a shard with sha256 {info.source_sha256[:12]}..., "
-                         f"this shard has {source_sha256[:12]}... (relabel it)")
+        raise InputError(
+            f"{path}: labels were made for a shard with sha256 {info.source_sha256[:12]}..., "
+            f"this shard has {source_sha256[:12]}... (relabel it)"
+        )
     if kind is not None and info.kind != kind:
         raise InputError(f"{path}: labels a '{info.kind}' shard, expected '{kind}'")
     if count is not None and info.count != count:

@@ -83,7 +83,9 @@ def keypoint_list(keypoints, device=None) -> list[torch.Tensor]:
     return out
 
 
-def keypoints_to_labels(keypoints, h: int, w: int, generator: torch.Generator | None = None, device=None) -> torch.Tensor:
+def keypoints_to_labels(
+    keypoints, h: int, w: int, generator: torch.Generator | None = None, device=None
+) -> torch.Tensor:
     """Detector targets: (B, h, w) int64, dy * 8 + dx of the cell's (picked) keypoint, 64 = none.
 
     ``h, w`` are the cell grid (image H/8, W/8). With several keypoints in one cell, one
@@ -120,7 +122,9 @@ def keypoints_to_labels(keypoints, h: int, w: int, generator: torch.Generator | 
     return labels.view(b, h, w)
 
 
-def cell_validity(valid_mask: torch.Tensor | None, h: int, w: int, batch: int, min_valid_fraction: float = 1.0, device=None) -> torch.Tensor:
+def cell_validity(
+    valid_mask: torch.Tensor | None, h: int, w: int, batch: int, min_valid_fraction: float = 1.0, device=None
+) -> torch.Tensor:
     """(B, h, w) bool: cells with at least ``min_valid_fraction`` of their pixels valid.
 
     ``valid_mask``: (B, 8h, 8w) bool pixel mask, or None (every cell valid).
@@ -134,7 +138,9 @@ def cell_validity(valid_mask: torch.Tensor | None, h: int, w: int, batch: int, m
     return frac >= min_valid_fraction - 1e-6
 
 
-def detector_loss_per_image(logits: torch.Tensor, labels: torch.Tensor, cell_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def detector_loss_per_image(
+    logits: torch.Tensor, labels: torch.Tensor, cell_valid: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Per image mean cross-entropy over valid cells: (loss (B,), has_valid_cells (B,) bool).
 
     logits (B, 65, h, w), labels (B, h, w) int64, cell_valid (B, h, w) bool. Images
@@ -241,7 +247,11 @@ def descriptor_positives(fisheye_camera: CameraModel, Ks, Hs, fisheye_hw, persp_
 
 # -- descriptor loss (torch) ----------------------------------------------------------
 def descriptor_loss_per_view(
-    fisheye_desc: torch.Tensor, persp_desc: torch.Tensor, positive: torch.Tensor, tau: float = 0.15, method: str = "gather"
+    fisheye_desc: torch.Tensor,
+    persp_desc: torch.Tensor,
+    positive: torch.Tensor,
+    tau: float = 0.15,
+    method: str = "gather",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. descriptor per (sample, view): (loss (B, K), has_correspondences (B, K) bool).
 
@@ -362,10 +372,14 @@ def total_loss(
 
     h, w = f_logits.shape[-2:]
     labels = keypoints_to_labels(fisheye_keypoints, h, w, generator, device=f_logits.device)
-    det_f, ok_f = detector_loss_per_image(f_logits, labels, cell_validity(fisheye_valid, h, w, b, frac, f_logits.device))
+    det_f, ok_f = detector_loss_per_image(
+        f_logits, labels, cell_validity(fisheye_valid, h, w, b, frac, f_logits.device)
+    )
     h2, w2 = p_logits.shape[-2:]
     labels = keypoints_to_labels(_flat_views(perspective_keypoints, b, kv), h2, w2, generator, device=f_logits.device)
-    det_p, ok_p = detector_loss_per_image(p_logits, labels, cell_validity(perspective_valid, h2, w2, b * kv, frac, f_logits.device))
+    det_p, ok_p = detector_loss_per_image(
+        p_logits, labels, cell_validity(perspective_valid, h2, w2, b * kv, frac, f_logits.device)
+    )
     det_p, ok_p = det_p.view(b, kv), ok_p.view(b, kv)
     det_p = (det_p * ok_p).sum(-1) / ok_p.sum(-1).clamp(min=1)
 

@@ -30,8 +30,9 @@ import json
 import os
 import re
 import time
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -280,11 +281,25 @@ def write_shard(path: str | os.PathLike, kind: str, samples: dict, config: Any) 
 def _write_dataset(f, name: str, value) -> None:
     if isinstance(value, list):
         data = np.array(value, dtype=object)
-        f.create_dataset(name, data=data, dtype=_str_dtype(), chunks=(1,), compression="gzip",
-                         compression_opts=_GZIP_LEVEL, track_times=False)
+        f.create_dataset(
+            name,
+            data=data,
+            dtype=_str_dtype(),
+            chunks=(1,),
+            compression="gzip",
+            compression_opts=_GZIP_LEVEL,
+            track_times=False,
+        )
         return
-    f.create_dataset(name, data=value, chunks=(1,) + value.shape[1:], compression="gzip",
-                     compression_opts=_GZIP_LEVEL, fletcher32=True, track_times=False)
+    f.create_dataset(
+        name,
+        data=value,
+        chunks=(1,) + value.shape[1:],
+        compression="gzip",
+        compression_opts=_GZIP_LEVEL,
+        fletcher32=True,
+        track_times=False,
+    )
 
 
 # -- the shared generator driver -------------------------------------------------------
@@ -423,16 +438,46 @@ def generate_set(
     try:
         if not os.access(out_dir, os.W_OK):
             raise InputError(f"{out_dir}: output folder is not writable")
-        return _generate(out_dir, kind, count, make_sample, cfg, samples_per_shard, plan, mine, workers,
-                         shard_index, num_shards, desc, card_writer, card_facts, start_method)
+        return _generate(
+            out_dir,
+            kind,
+            count,
+            make_sample,
+            cfg,
+            samples_per_shard,
+            plan,
+            mine,
+            workers,
+            shard_index,
+            num_shards,
+            desc,
+            card_writer,
+            card_facts,
+            start_method,
+        )
     except BaseException:
         if created and not any(out_dir.iterdir()):  # leave nothing behind a failed first run
             out_dir.rmdir()
         raise
 
 
-def _generate(out_dir, kind, count, make_sample, cfg, samples_per_shard, plan, mine, workers,
-              shard_index, num_shards, desc, card_writer, card_facts, start_method) -> dict:
+def _generate(
+    out_dir,
+    kind,
+    count,
+    make_sample,
+    cfg,
+    samples_per_shard,
+    plan,
+    mine,
+    workers,
+    shard_index,
+    num_shards,
+    desc,
+    card_writer,
+    card_facts,
+    start_method,
+) -> dict:
     cfg_json = config_to_json(cfg)
     if (out_dir / INDEX).exists():
         index = read_index(out_dir)
@@ -462,9 +507,15 @@ def _generate(out_dir, kind, count, make_sample, cfg, samples_per_shard, plan, m
         _finish_set(out_dir, index, card_writer, card_facts)
         return index
     partial = {
-        "format": PART_FORMAT, "version": VERSION, "kind": kind, "count": int(count),
-        "samples_per_shard": int(samples_per_shard), "shard_index": int(shard_index),
-        "num_shards": int(num_shards), "shards": part, "config": cfg,
+        "format": PART_FORMAT,
+        "version": VERSION,
+        "kind": kind,
+        "count": int(count),
+        "samples_per_shard": int(samples_per_shard),
+        "shard_index": int(shard_index),
+        "num_shards": int(num_shards),
+        "shards": part,
+        "config": cfg,
         "card_facts": dict(card_facts or {}),
     }
     write_bytes_atomic(out_dir / part_name(shard_index, num_shards), index_bytes(partial))
@@ -539,7 +590,9 @@ def merge_index(set_dir: str | os.PathLike, card_writer: CardWriter | None = Non
     have = {d["shard_index"] for d in loaded}
     missing = sorted(set(range(n_slices)) - have)
     if missing:
-        raise InputError(f"{set_dir}: slices {missing} of {n_slices} have not finished (no {part_name(missing[0], n_slices)})")
+        raise InputError(
+            f"{set_dir}: slices {missing} of {n_slices} have not finished (no {part_name(missing[0], n_slices)})"
+        )
     plan = plan_shards(first["count"], first["samples_per_shard"])
     by_name = {e["name"]: e for d in loaded for e in d["shards"]}
     entries = []
@@ -550,9 +603,13 @@ def merge_index(set_dir: str | os.PathLike, card_writer: CardWriter | None = Non
         if e is None or not path.is_file():
             raise InputError(f"{path}: missing; rerun slice {i % n_slices} of {n_slices}")
         if e["count"] != stop - start or path.stat().st_size != e["bytes"]:
-            raise InputError(f"{path}: size or count differs from its partial index (truncated?); delete it and rerun slice {i % n_slices}")
+            raise InputError(
+                f"{path}: size or count differs from its partial index (truncated?); delete it and rerun slice {i % n_slices}"
+            )
         if check_digests and sha256_file(path) != e["sha256"]:
-            raise InputError(f"{path}: sha256 differs from its partial index (corrupt); delete it and rerun slice {i % n_slices}")
+            raise InputError(
+                f"{path}: sha256 differs from its partial index (corrupt); delete it and rerun slice {i % n_slices}"
+            )
         entries.append({"name": name, "count": e["count"], "bytes": e["bytes"], "sha256": e["sha256"]})
     index = _new_index(first["kind"], entries, first["config"])
     _finish_set(set_dir, index, card_writer, first.get("card_facts"))
@@ -574,7 +631,11 @@ def read_index(set_dir: str | os.PathLike) -> dict:
         raise InputError(f"{set_dir}: not a folder")
     if not path.is_file():
         parts = sorted(p.name for p in set_dir.glob("index.part-*-of-*.json"))
-        hint = f" (found {len(parts)} partial indexes: run `hybrid-datagen merge-index {set_dir}`)" if parts else " (incomplete or not a shard set)"
+        hint = (
+            f" (found {len(parts)} partial indexes: run `hybrid-datagen merge-index {set_dir}`)"
+            if parts
+            else " (incomplete or not a shard set)"
+        )
         raise InputError(f"{path}: missing{hint}")
     from .io import read_json
 
@@ -593,11 +654,18 @@ def read_index(set_dir: str | os.PathLike) -> dict:
             raise InputError(f"{path}: shards[{i}] must have exactly name, count, bytes, sha256")
         if e["name"] != shard_name(i):
             raise InputError(f"{path}: shards[{i}] is {e['name']!r}, expected {shard_name(i)!r}")
-        if not (isinstance(e["count"], int) and e["count"] > 0 and isinstance(e["bytes"], int)
-                and isinstance(e["sha256"], str) and re.fullmatch(r"[0-9a-f]{64}", e["sha256"])):
+        if not (
+            isinstance(e["count"], int)
+            and e["count"] > 0
+            and isinstance(e["bytes"], int)
+            and isinstance(e["sha256"], str)
+            and re.fullmatch(r"[0-9a-f]{64}", e["sha256"])
+        ):
             raise InputError(f"{path}: shards[{i}] has a bad count, bytes or sha256")
     if idx.get("count") != sum(e["count"] for e in shards):
-        raise InputError(f"{path}: count {idx.get('count')!r} is not the sum of the shard counts ({sum(e['count'] for e in shards)})")
+        raise InputError(
+            f"{path}: count {idx.get('count')!r} is not the sum of the shard counts ({sum(e['count'] for e in shards)})"
+        )
     if not isinstance(idx.get("config"), dict):
         raise InputError(f"{path}: 'config' must be an object")
     return idx
@@ -758,7 +826,9 @@ def _check_values(f, kind: str, quick: bool) -> list[str]:
         pts = kp[used]
         if not np.isfinite(pts).all():
             out.append("keypoints: non-finite values among the first num_keypoints")
-        elif pts.size and ((pts[:, 0] < -0.5) | (pts[:, 0] > w - 0.5) | (pts[:, 1] < -0.5) | (pts[:, 1] > h - 0.5)).any():
+        elif (
+            pts.size and ((pts[:, 0] < -0.5) | (pts[:, 0] > w - 0.5) | (pts[:, 1] < -0.5) | (pts[:, 1] > h - 0.5)).any()
+        ):
             out.append(f"keypoints: points outside the {w}x{h} image")
         if not np.isnan(kp[~used]).all():
             out.append("keypoints: padding after num_keypoints must be NaN")
@@ -813,8 +883,14 @@ class ShardSet:
 
     MAX_OPEN = 64  # h5py files kept open per process (least recently opened closed first)
 
-    def __init__(self, set_dir: str | os.PathLike, kind: str | None = None, digests: str = "eager",
-                 shards: Iterable[int] | None = None, labels: str | os.PathLike | None = None):
+    def __init__(
+        self,
+        set_dir: str | os.PathLike,
+        kind: str | None = None,
+        digests: str = "eager",
+        shards: Iterable[int] | None = None,
+        labels: str | os.PathLike | None = None,
+    ):
         self.set_dir = Path(set_dir)
         self.index = read_index(self.set_dir)
         self.kind = self.index["kind"]
@@ -839,7 +915,9 @@ class ShardSet:
             if not path.is_file():
                 raise InputError(f"{path}: missing (listed in index.json)")
             if path.stat().st_size != entries[i]["bytes"]:
-                raise InputError(f"{path}: {path.stat().st_size} bytes, index.json says {entries[i]['bytes']} (truncated or replaced)")
+                raise InputError(
+                    f"{path}: {path.stat().st_size} bytes, index.json says {entries[i]['bytes']} (truncated or replaced)"
+                )
             if digests == "eager":
                 self._verify(i)
         self.labels_dir = self._find_labels(labels)
@@ -903,10 +981,16 @@ class ShardSet:
             f = _h5().File(self.shard_path(i), "r")
             e = self.index["shards"][i]
             a = f.attrs
-            if (a.get("format") != FORMAT or a.get("kind") != self.kind or a.get("count") != e["count"]
-                    or json.loads(a.get("config", "null")) != self.config):
+            if (
+                a.get("format") != FORMAT
+                or a.get("kind") != self.kind
+                or a.get("count") != e["count"]
+                or json.loads(a.get("config", "null")) != self.config
+            ):
                 f.close()
-                raise InputError(f"{self.shard_path(i)}: root attributes (kind, count, config) disagree with index.json")
+                raise InputError(
+                    f"{self.shard_path(i)}: root attributes (kind, count, config) disagree with index.json"
+                )
             if len(self._files) >= self.MAX_OPEN:  # bound open files on sets of thousands of shards
                 old = next(iter(self._files))
                 self._files.pop(old)[0].close()
@@ -928,13 +1012,17 @@ class ShardSet:
             raise InputError(f"{path}: cannot be read as HDF5 ({e})") from None
         if f.attrs.get("source_sha256") != self.index["shards"][i]["sha256"]:
             f.close()
-            raise InputError(f"{path}: source_sha256 does not match {self.index['shards'][i]['name']} (labels of another shard)")
+            raise InputError(
+                f"{path}: source_sha256 does not match {self.index['shards'][i]['name']} (labels of another shard)"
+            )
         names = []
         f.visititems(lambda n, o: names.append(n) if isinstance(o, _h5().Dataset) else None)
         for n in names:
             if f[n].shape[:1] != (self.index["shards"][i]["count"],):
                 f.close()
-                raise InputError(f"{path}: {n} has shape {f[n].shape}, expected {self.index['shards'][i]['count']} samples")
+                raise InputError(
+                    f"{path}: {n} has shape {f[n].shape}, expected {self.index['shards'][i]['count']} samples"
+                )
         return f, sorted(names)
 
     def __getstate__(self):
@@ -983,7 +1071,9 @@ def _dist_rank_world(rank: int | None, world_size: int | None) -> tuple[int, int
     import torch.distributed as dist
 
     if dist.is_available() and dist.is_initialized():
-        return (dist.get_rank() if rank is None else int(rank)), (dist.get_world_size() if world_size is None else int(world_size))
+        return (dist.get_rank() if rank is None else int(rank)), (
+            dist.get_world_size() if world_size is None else int(world_size)
+        )
     return (0 if rank is None else int(rank)), (1 if world_size is None else int(world_size))
 
 
@@ -1008,18 +1098,31 @@ class _ShardDatasetMixin:
 
     kind = ""
 
-    def __init__(self, set_dir, rank: int | None = None, world_size: int | None = None, labels=None,
-                 digests: str = "eager", transform: Callable[[dict], dict] | None = None, equal_length: bool = False):
+    def __init__(
+        self,
+        set_dir,
+        rank: int | None = None,
+        world_size: int | None = None,
+        labels=None,
+        digests: str = "eager",
+        transform: Callable[[dict], dict] | None = None,
+        equal_length: bool = False,
+    ):
         rank, world_size = _dist_rank_world(rank, world_size)
         index = read_index(set_dir)
         if index["kind"] != self.kind:
-            raise InputError(f"{Path(set_dir) / INDEX}: a {index['kind']!r} set, {type(self).__name__} reads {self.kind!r} sets")
+            raise InputError(
+                f"{Path(set_dir) / INDEX}: a {index['kind']!r} set, {type(self).__name__} reads {self.kind!r} sets"
+            )
         mine = split_shards(len(index["shards"]), rank, world_size)
         self.shards = ShardSet(set_dir, kind=self.kind, digests=digests, shards=mine, labels=labels)
         self.rank, self.world_size, self.transform = rank, world_size, transform
         self._len = len(self.shards)
         if equal_length:
-            per_rank = [sum(index["shards"][i]["count"] for i in split_shards(len(index["shards"]), r, world_size)) for r in range(world_size)]
+            per_rank = [
+                sum(index["shards"][i]["count"] for i in split_shards(len(index["shards"]), r, world_size))
+                for r in range(world_size)
+            ]
             self._len = min(per_rank)
 
     @property
@@ -1083,7 +1186,11 @@ def _build_datasets() -> dict[str, type]:
 
         make("_ShardDataset", (_ShardDatasetMixin, Dataset), _ShardDatasetMixin.__doc__)
         base = _DATASETS["_ShardDataset"]
-        for name, mixin in (("HybridDataset", _HybridMixin), ("ImageDataset", _ImageMixin), ("ShapesDataset", _ShapesMixin)):
+        for name, mixin in (
+            ("HybridDataset", _HybridMixin),
+            ("ImageDataset", _ImageMixin),
+            ("ShapesDataset", _ShapesMixin),
+        ):
             make(name, (mixin, base), f"{mixin.__doc__}\n\n{_ShardDatasetMixin.__doc__}")
     return _DATASETS
 

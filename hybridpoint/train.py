@@ -44,46 +44,47 @@ STAGES = ("detector", "joint")
 
 # -- configuration ------------------------------------------------------------------------
 
+
 @dataclass
 class DataConfig:
-    shards: list[str] = field(default_factory=list)   # shard set folders (shapes, images or hybrid)
-    labels: list[str] = field(default_factory=list)   # label folder per set, "" = the shard's own keypoints (shapes)
-    batch_size: int = 16            # samples per step and process (paper: 16)
-    workers: int = 4                # DataLoader worker processes (0 = load in the training process)
-    prefetch_factor: int = 2        # batches each worker loads ahead
-    max_labels: int = 1024          # keypoint labels per image kept (label rows are sorted by score)
+    shards: list[str] = field(default_factory=list)  # shard set folders (shapes, images or hybrid)
+    labels: list[str] = field(default_factory=list)  # label folder per set, "" = the shard's own keypoints (shapes)
+    batch_size: int = 16  # samples per step and process (paper: 16)
+    workers: int = 4  # DataLoader worker processes (0 = load in the training process)
+    prefetch_factor: int = 2  # batches each worker loads ahead
+    max_labels: int = 1024  # keypoint labels per image kept (label rows are sorted by score)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
 @dataclass
 class OptimConfig:
-    lr: float = 1e-3                # Adam learning rate (paper: 1e-3)
+    lr: float = 1e-3  # Adam learning rate (paper: 1e-3)
     betas: tuple[float, float] = (0.9, 0.999)
     weight_decay: float = 0.0
-    warmup_steps: int = 0           # linear warm-up from 0 to lr over these steps
-    schedule: str = "constant"      # "constant" or "cosine" (decay to min_lr_ratio * lr at the last step)
+    warmup_steps: int = 0  # linear warm-up from 0 to lr over these steps
+    schedule: str = "constant"  # "constant" or "cosine" (decay to min_lr_ratio * lr at the last step)
     min_lr_ratio: float = 0.0
-    grad_clip: float = 0.0          # max gradient norm, 0 = off
+    grad_clip: float = 0.0  # max gradient norm, 0 = off
 
 
 @dataclass
 class TrainConfig:
-    stage: str = "detector"         # "detector" or "joint"
-    model: str = "paper"            # model preset (paper, small, tiny, superpoint)
-    init: str = ""                  # checkpoint whose weights start this run ("" = random init)
-    steps: int = 1000               # optimiser steps in total
-    seed: int = 0                   # every random draw of the run derives from it
+    stage: str = "detector"  # "detector" or "joint"
+    model: str = "paper"  # model preset (paper, small, tiny, superpoint)
+    init: str = ""  # checkpoint whose weights start this run ("" = random init)
+    steps: int = 1000  # optimiser steps in total
+    seed: int = 0  # every random draw of the run derives from it
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
-    loss: LossConfig = field(default_factory=LossConfig)   # gamma (0.001), tau (0.15), ...
-    checkpoint_every: int = 500     # write <run>/checkpoint.pt every this many steps (and at the end)
-    log_every: int = 10             # one metrics.jsonl row every this many steps
-    device: str = "auto"            # "auto" (cuda if available), "cpu", "cuda"
-    amp: str = "bf16"               # "bf16" autocast on GPU, "none"; always off on CPU
-    compile: bool = False           # torch.compile the model
-    channels_last: bool = False     # channels_last memory format (faster convolutions on GPU)
-    tensorboard: bool = False       # also log to TensorBoard (needs the tensorboard package)
-    log_sample_ids: bool = False    # write the sample ids of every batch to samples.rank<r>.jsonl
+    loss: LossConfig = field(default_factory=LossConfig)  # gamma (0.001), tau (0.15), ...
+    checkpoint_every: int = 500  # write <run>/checkpoint.pt every this many steps (and at the end)
+    log_every: int = 10  # one metrics.jsonl row every this many steps
+    device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda"
+    amp: str = "bf16"  # "bf16" autocast on GPU, "none"; always off on CPU
+    compile: bool = False  # torch.compile the model
+    channels_last: bool = False  # channels_last memory format (faster convolutions on GPU)
+    tensorboard: bool = False  # also log to TensorBoard (needs the tensorboard package)
+    log_sample_ids: bool = False  # write the sample ids of every batch to samples.rank<r>.jsonl
 
 
 def validate_config(cfg: TrainConfig) -> None:
@@ -93,10 +94,16 @@ def validate_config(cfg: TrainConfig) -> None:
     if not cfg.data.shards:
         raise InputError("config: data.shards is empty (give --shards)")
     if cfg.data.labels and len(cfg.data.labels) != len(cfg.data.shards):
-        raise InputError(f"config: {len(cfg.data.labels)} label folders for {len(cfg.data.shards)} shard sets "
-                         "(give one per set, \"\" for a shapes set)")
-    for name, v in (("steps", cfg.steps), ("data.batch_size", cfg.data.batch_size),
-                    ("checkpoint_every", cfg.checkpoint_every), ("log_every", cfg.log_every)):
+        raise InputError(
+            f"config: {len(cfg.data.labels)} label folders for {len(cfg.data.shards)} shard sets "
+            '(give one per set, "" for a shapes set)'
+        )
+    for name, v in (
+        ("steps", cfg.steps),
+        ("data.batch_size", cfg.data.batch_size),
+        ("checkpoint_every", cfg.checkpoint_every),
+        ("log_every", cfg.log_every),
+    ):
         if v < 1:
             raise InputError(f"config: {name} must be >= 1, got {v}")
     if cfg.optim.schedule not in ("constant", "cosine"):
@@ -112,6 +119,7 @@ class NonFiniteLoss(RuntimeError):
 
 
 # -- distributed setup --------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class DistInfo:
@@ -156,6 +164,7 @@ def seed_everything(seed: int, rank: int) -> None:
 
 # -- data ----------------------------------------------------------------------------------
 
+
 def _image_tensor(img: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
     """uint8 (H, W) -> augmented float32 (1, H, W) in [0, 1]."""
     if img.ndim != 2:
@@ -193,11 +202,12 @@ class TrainSamples(torch.utils.data.Dataset):
       Always ``sample_id`` int64 = set number * 2^32 + the sample's index in its set.
     """
 
-    def __init__(self, dataset, kind: str, set_number: int, stage: str, seed: int, augment_cfg: AugmentConfig,
-                 max_labels: int):
+    def __init__(
+        self, dataset, kind: str, set_number: int, stage: str, seed: int, augment_cfg: AugmentConfig, max_labels: int
+    ):
         self.dataset, self.kind, self.set_number = dataset, kind, set_number
         self.stage, self.seed, self.augment_cfg, self.max_labels = stage, seed, augment_cfg, max_labels
-        self._masks: dict[str, np.ndarray] = {}   # per process: camera JSON -> valid mask
+        self._masks: dict[str, np.ndarray] = {}  # per process: camera JSON -> valid mask
 
     def __len__(self):
         return len(self.dataset)
@@ -229,16 +239,22 @@ class TrainSamples(torch.utils.data.Dataset):
             "fisheye_keypoints": _padded(_require_key(s, "labels/fisheye/keypoints"), self.max_labels),
             "fisheye_valid": self._masks[cam_json],
             "views": np.stack([_image_tensor(v, rng, self.augment_cfg) for v in views]),
-            "view_keypoints": np.stack([_padded(kp, self.max_labels) for kp in _require_key(s, "labels/perspective/keypoints")]),
+            "view_keypoints": np.stack(
+                [_padded(kp, self.max_labels) for kp in _require_key(s, "labels/perspective/keypoints")]
+            ),
         }
         if self.stage == "joint":
-            out["positives"] = descriptor_positives(camera, s["perspective/K"], s["perspective/H"], fe.shape, views.shape[1:])
+            out["positives"] = descriptor_positives(
+                camera, s["perspective/K"], s["perspective/H"], fe.shape, views.shape[1:]
+            )
         return out
 
 
 def _require_key(s: dict, name: str):
     if name not in s:
-        raise InputError(f"sample {s.get('source/id', '?')}: no '{name}' (images/hybrid sets train on a labels folder: --labels)")
+        raise InputError(
+            f"sample {s.get('source/id', '?')}: no '{name}' (images/hybrid sets train on a labels folder: --labels)"
+        )
     return s[name]
 
 
@@ -267,7 +283,7 @@ class EpochBatchSampler(torch.utils.data.Sampler):
         while True:
             perm = np.random.default_rng([self.seed, self.rank, epoch]).permutation(self.n)
             for j in range(b, self.steps_per_epoch):
-                yield [(epoch, int(i)) for i in perm[j * self.batch_size:(j + 1) * self.batch_size]]
+                yield [(epoch, int(i)) for i in perm[j * self.batch_size : (j + 1) * self.batch_size]]
             epoch, b = epoch + 1, 0
 
 
@@ -278,8 +294,9 @@ def open_training_sets(cfg: TrainConfig, dist_info: DistInfo) -> torch.utils.dat
     kinds, parts = set(), []
     labels = cfg.data.labels or [""] * len(cfg.data.shards)
     for j, (set_dir, label_dir) in enumerate(zip(cfg.data.shards, labels)):
-        ds = shards.open_dataset(set_dir, labels=label_dir or None, rank=dist_info.rank,
-                                 world_size=dist_info.world_size)
+        ds = shards.open_dataset(
+            set_dir, labels=label_dir or None, rank=dist_info.rank, world_size=dist_info.world_size
+        )
         kind = ds.kind
         if kind != "shapes" and not label_dir:
             raise InputError(f"{set_dir}: a '{kind}' set needs a labels folder (hybrid-train label)")
@@ -314,12 +331,14 @@ def make_loader(dataset, cfg: TrainConfig, dist_info: DistInfo, device: torch.de
     kw = {}
     if cfg.data.workers > 0:
         kw = dict(persistent_workers=True, prefetch_factor=cfg.data.prefetch_factor)
-    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.data.workers,
-                                         pin_memory=device.type == "cuda", **kw)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_sampler=sampler, num_workers=cfg.data.workers, pin_memory=device.type == "cuda", **kw
+    )
     return loader, sampler
 
 
 # -- model, optimiser, schedule -------------------------------------------------------------
+
 
 def build_network(cfg: TrainConfig) -> nn.Module:
     """A fresh network of preset ``cfg.model``, or the architecture and weights of ``cfg.init``."""
@@ -366,6 +385,7 @@ class MultiForward(nn.Module):
 
 # -- losses ---------------------------------------------------------------------------------
 
+
 def _to(batch: dict, device: torch.device, channels_last: bool) -> dict:
     out = {}
     for k, v in batch.items():
@@ -386,8 +406,9 @@ def step_generator(seed: int, rank: int, step: int, device: torch.device) -> tor
     return g
 
 
-def compute_losses(net: "MultiForward", batch: dict, stage: str, loss_cfg: LossConfig,
-                   generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+def compute_losses(
+    net: MultiForward, batch: dict, stage: str, loss_cfg: LossConfig, generator: torch.Generator | None = None
+) -> dict[str, torch.Tensor]:
     """Scalar losses of one batch: ``loss`` and its parts (``det``; hybrid: ``det_fisheye``,
     ``det_perspective``; joint stage: ``des``). See the module docstring."""
     from .losses import detector_loss, total_loss
@@ -399,8 +420,16 @@ def compute_losses(net: "MultiForward", batch: dict, stage: str, loss_cfg: LossC
         return {"loss": det, "det": det}
     fe, pv = net(batch["fisheye"], batch["views"].flatten(0, 1))
     if stage == "joint":
-        out = total_loss(fe, pv, batch["fisheye_keypoints"], batch["view_keypoints"], batch["positives"],
-                         fisheye_valid=batch["fisheye_valid"], config=loss_cfg, generator=generator)
+        out = total_loss(
+            fe,
+            pv,
+            batch["fisheye_keypoints"],
+            batch["view_keypoints"],
+            batch["positives"],
+            fisheye_valid=batch["fisheye_valid"],
+            config=loss_cfg,
+            generator=generator,
+        )
         return {k: out[k] for k in ("loss", "det", "det_fisheye", "det_perspective", "des")}
     det_f = detector_loss(fe["logits"], batch["fisheye_keypoints"], batch["fisheye_valid"], generator, frac)
     # the K views of every sample weigh equally: the mean over B*K images is the mean of the per-sample means
@@ -411,6 +440,7 @@ def compute_losses(net: "MultiForward", batch: dict, stage: str, loss_cfg: LossC
 
 # -- checkpoints ------------------------------------------------------------------------------
 
+
 def rng_state() -> dict:
     """Python, numpy, torch (and CUDA) generator states, as tensors and plain values.
 
@@ -420,9 +450,13 @@ def rng_state() -> dict:
     npst = np.random.get_state(legacy=False)
     state = {
         "python": random.getstate(),
-        "numpy": {"bit_generator": npst["bit_generator"], "key": torch.from_numpy(npst["state"]["key"].astype(np.int64)),
-                  "pos": int(npst["state"]["pos"]), "has_gauss": int(npst["has_gauss"]),
-                  "gauss": float(npst["gauss"])},
+        "numpy": {
+            "bit_generator": npst["bit_generator"],
+            "key": torch.from_numpy(npst["state"]["key"].astype(np.int64)),
+            "pos": int(npst["state"]["pos"]),
+            "has_gauss": int(npst["has_gauss"]),
+            "gauss": float(npst["gauss"]),
+        },
         "torch": torch.get_rng_state(),
     }
     if torch.cuda.is_available():
@@ -434,8 +468,14 @@ def set_rng_state(state: dict) -> None:
     py = state["python"]
     random.setstate((py[0], tuple(py[1]), py[2]))
     n = state["numpy"]
-    np.random.set_state({"bit_generator": n["bit_generator"], "has_gauss": n["has_gauss"], "gauss": n["gauss"],
-                         "state": {"key": n["key"].numpy().astype(np.uint32), "pos": n["pos"]}})
+    np.random.set_state(
+        {
+            "bit_generator": n["bit_generator"],
+            "has_gauss": n["has_gauss"],
+            "gauss": n["gauss"],
+            "state": {"key": n["key"].numpy().astype(np.uint32), "pos": n["pos"]},
+        }
+    )
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
@@ -451,7 +491,11 @@ def save_checkpoint(path: Path, net, opt, sched, step: int, cfg: TrainConfig, po
     from .models.inference import checkpoint_dict
 
     state = checkpoint_dict(
-        net, optimizer=opt.state_dict(), scheduler=sched.state_dict(), step=step, rng=rng_state(),
+        net,
+        optimizer=opt.state_dict(),
+        scheduler=sched.state_dict(),
+        step=step,
+        rng=rng_state(),
         config=to_dict(cfg),
         # the sampler's order is a function of (seed, rank, epoch): the position is the data state
         data_position={"step": step, "epoch": position[0], "batch": position[1]},
@@ -469,6 +513,7 @@ def load_checkpoint(path: str | Path) -> dict:
 
 # -- metrics ----------------------------------------------------------------------------------
 
+
 class MetricsLog:
     """metrics.jsonl rows (rank 0), plus TensorBoard when the package is installed and asked for."""
 
@@ -484,7 +529,9 @@ class MetricsLog:
 
                 self.writer = SummaryWriter(str(run_dir / "tensorboard"))
             except ImportError:
-                print("hybrid-train: note: tensorboard is not installed; logging to metrics.jsonl only", file=sys.stderr)
+                print(
+                    "hybrid-train: note: tensorboard is not installed; logging to metrics.jsonl only", file=sys.stderr
+                )
 
     def write(self, row: dict) -> None:
         if not self.enabled:
@@ -514,6 +561,7 @@ def _truncate_metrics(path: Path, keep_until: int) -> None:
 
 # -- the loop -----------------------------------------------------------------------------------
 
+
 @dataclass
 class TrainRun:
     """What the loop carries: the wrapped network, its optimiser and the bookkeeping."""
@@ -521,8 +569,8 @@ class TrainRun:
     cfg: TrainConfig
     dist: DistInfo
     device: torch.device
-    model: nn.Module        # the HybridPointNet itself (what checkpoints hold)
-    net: nn.Module          # what the loop calls: MultiForward(model), maybe DDP- and compile-wrapped
+    model: nn.Module  # the HybridPointNet itself (what checkpoints hold)
+    net: nn.Module  # what the loop calls: MultiForward(model), maybe DDP- and compile-wrapped
     opt: torch.optim.Optimizer
     sched: object
     run_dir: Path
@@ -573,9 +621,11 @@ def _train_step(run: TrainRun, batch: dict) -> dict[str, float]:
     if _all_reduce(bad, run.dist).item() > 0:
         ckpt = run.run_dir / "checkpoint.pt"
         kept = f"last good checkpoint: {ckpt}" if ckpt.exists() else "no checkpoint had been written yet"
-        raise NonFiniteLoss(f"loss is not finite at step {run.step + 1} "
-                            f"({', '.join(f'{k}={v:.4g}' for k, v in zip(sorted(parts), values.tolist()))}); "
-                            f"stopped, {kept}")
+        raise NonFiniteLoss(
+            f"loss is not finite at step {run.step + 1} "
+            f"({', '.join(f'{k}={v:.4g}' for k, v in zip(sorted(parts), values.tolist()))}); "
+            f"stopped, {kept}"
+        )
     run.opt.zero_grad(set_to_none=True)
     parts["loss"].backward()
     if run.cfg.optim.grad_clip > 0:
@@ -599,8 +649,9 @@ def _log_row(run: TrainRun, sums: dict, n: int, wait: float, elapsed: float, lr:
 
 def _save(run: TrainRun, sampler: EpochBatchSampler) -> None:
     if run.dist.main:
-        save_checkpoint(run.run_dir / "checkpoint.pt", run.model, run.opt, run.sched, run.step, run.cfg,
-                        sampler.position(run.step))
+        save_checkpoint(
+            run.run_dir / "checkpoint.pt", run.model, run.opt, run.sched, run.step, run.cfg, sampler.position(run.step)
+        )
 
 
 def _loop(run: TrainRun, loader, sampler, metrics: MetricsLog, stop_at: int) -> None:
@@ -609,8 +660,14 @@ def _loop(run: TrainRun, loader, sampler, metrics: MetricsLog, stop_at: int) -> 
     ids_file = None
     if run.cfg.log_sample_ids:
         ids_file = open(run.run_dir / f"samples.rank{run.dist.rank}.jsonl", "a", encoding="utf-8")
-    bar = tqdm(total=run.cfg.steps, initial=run.step, desc=f"train {run.cfg.stage}", unit="step",
-               file=sys.stderr, disable=None if run.dist.main else True)
+    bar = tqdm(
+        total=run.cfg.steps,
+        initial=run.step,
+        desc=f"train {run.cfg.stage}",
+        unit="step",
+        file=sys.stderr,
+        disable=None if run.dist.main else True,
+    )
     sums, n, wait, t0 = {}, 0, 0.0, time.perf_counter()
     it = iter(loader)
     try:

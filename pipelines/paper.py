@@ -40,13 +40,57 @@ def prepare_g2d(out: Path, g2d: Path, q: dict, w: list, log: Path) -> tuple[list
     """G2D captures -> (hybrid train sets, hybrid test sets, images sets)."""
     g2d = g2d.resolve()
     name = g2d.parent.name if g2d.name == "dataset" else g2d.name
-    fe = steps.cubemap2fisheye(g2d, out / f"fisheye-gtav-{name}", "--model", "equidistant", "--fov", 185,
-                               "--size", q["fisheye_size"], "--rotations", q["rotations"], "--max-tilt", 30, *w,
-                               layout="g2d", log=log)
-    tr = steps.shard_set("sample-perspectives", fe, out / f"gtav-{name}-train", "--k", 5, "--size", q["size"], "--split", "train",
-                         "--test-fraction", q["test_fraction"], *w, log=log)
-    te = steps.shard_set("sample-perspectives", fe, out / f"gtav-{name}-test", "--k", 5, "--size", q["size"], "--split", "test",
-                         "--test-fraction", q["test_fraction"], "--max-images", 600, "--seed", 1, *w, log=log)
+    fe = steps.cubemap2fisheye(
+        g2d,
+        out / f"fisheye-gtav-{name}",
+        "--model",
+        "equidistant",
+        "--fov",
+        185,
+        "--size",
+        q["fisheye_size"],
+        "--rotations",
+        q["rotations"],
+        "--max-tilt",
+        30,
+        *w,
+        layout="g2d",
+        log=log,
+    )
+    tr = steps.shard_set(
+        "sample-perspectives",
+        fe,
+        out / f"gtav-{name}-train",
+        "--k",
+        5,
+        "--size",
+        q["size"],
+        "--split",
+        "train",
+        "--test-fraction",
+        q["test_fraction"],
+        *w,
+        log=log,
+    )
+    te = steps.shard_set(
+        "sample-perspectives",
+        fe,
+        out / f"gtav-{name}-test",
+        "--k",
+        5,
+        "--size",
+        q["size"],
+        "--split",
+        "test",
+        "--test-fraction",
+        q["test_fraction"],
+        "--max-images",
+        600,
+        "--seed",
+        1,
+        *w,
+        log=log,
+    )
     im = steps.shard_set("pack-images", g2d / "images", out / f"gtav-{name}-images", "--size", q["size"], *w, log=log)
     return [tr], [te], [im]
 
@@ -58,19 +102,48 @@ def prepare_kitti360(out: Path, root: Path, q: dict, w: list, log: Path) -> tupl
     train, test = [], []
     for cam in ("image_02", "image_03"):
         if (k / cam / "train" / "manifest.jsonl").exists():
-            train.append(steps.shard_set("sample-perspectives", k / cam / "train", out / f"kitti360-{cam}-train",
-                                         "--k", 5, "--size", q["size"], *w, log=log))
+            train.append(
+                steps.shard_set(
+                    "sample-perspectives",
+                    k / cam / "train",
+                    out / f"kitti360-{cam}-train",
+                    "--k",
+                    5,
+                    "--size",
+                    q["size"],
+                    *w,
+                    log=log,
+                )
+            )
         if (k / cam / "test" / "manifest.jsonl").exists():
-            test.append(steps.shard_set("sample-perspectives", k / cam / "test", out / f"kitti360-{cam}-test",
-                                        "--k", 5, "--size", q["size"], "--seed", 1, *w, log=log))
-    im = steps.shard_set("pack-images", k / "perspective" / "train", out / "kitti360-images", "--size", q["size"],
-                         *w, log=log)
+            test.append(
+                steps.shard_set(
+                    "sample-perspectives",
+                    k / cam / "test",
+                    out / f"kitti360-{cam}-test",
+                    "--k",
+                    5,
+                    "--size",
+                    q["size"],
+                    "--seed",
+                    1,
+                    *w,
+                    log=log,
+                )
+            )
+    im = steps.shard_set(
+        "pack-images", k / "perspective" / "train", out / "kitti360-images", "--size", q["size"], *w, log=log
+    )
     return train, test, [im]
 
 
 def label_all(sets: list[Path], ckpt: Path, name: str, q: dict, device: str, log: Path) -> list[Path]:
-    return [steps.label(s, ckpt, name, "--config", CFG / "paper-adaptation.toml", "--device", device,
-                        *q["label_args"], log=log) for s in sets]
+    return [
+        steps.label(
+            s, ckpt, name, "--config", CFG / "paper-adaptation.toml", "--device", device, *q["label_args"], log=log
+        )
+        for s in sets
+    ]
 
 
 def shards_args(sets: list[Path], labels: list[Path]) -> list:
@@ -82,10 +155,20 @@ def shards_args(sets: list[Path], labels: list[Path]) -> list:
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Output folder.")
-@click.option("--g2d", "g2d_dirs", multiple=True, type=click.Path(path_type=Path, exists=True),
-              help="G2D capture folder (repeatable).")
-@click.option("--kitti360", "kitti_root", type=click.Path(path_type=Path, exists=True), default=None,
-              help="KITTI-360 root (raw layout).")
+@click.option(
+    "--g2d",
+    "g2d_dirs",
+    multiple=True,
+    type=click.Path(path_type=Path, exists=True),
+    help="G2D capture folder (repeatable).",
+)
+@click.option(
+    "--kitti360",
+    "kitti_root",
+    type=click.Path(path_type=Path, exists=True),
+    default=None,
+    help="KITTI-360 root (raw layout).",
+)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--nproc", type=int, default=1, show_default=True, help="Processes (GPUs) per training stage (torchrun).")
 @click.option("--workers", type=int, default=8, show_default=True, help="Processes for data generation.")
@@ -111,24 +194,54 @@ def main(out, g2d_dirs, kitti_root, device, nproc, workers, quick):
     if kitti_root is not None:
         for acc, new in zip((train, test, images), prepare_kitti360(out, kitti_root, q, w, log)):
             acc += new
-    shapes = steps.shard_set("synthetic-shapes", None, out / "shapes", "--count", q["shapes"], "--size", q["shapes_size"],
-                             *w, log=log)
+    shapes = steps.shard_set(
+        "synthetic-shapes", None, out / "shapes", "--count", q["shapes"], "--size", q["shapes_size"], *w, log=log
+    )
 
     t = ["--device", device, *q["train_args"]]
     launch = {"nproc": nproc}
     ckpt = steps.train(out / "det0", "--shards", shapes, "--config", CFG / "paper-detector.toml", *t, log=log, **launch)
     for r in (1, 2):  # the paper's two rounds of Homographic Adaptation on perspective images
         labels = label_all(images, ckpt, f"round{r}", q, device, log)
-        ckpt = steps.train(out / f"det{r}", *shards_args(images, labels), "--init", ckpt,
-                           "--config", CFG / "paper-detector-adapted.toml", *t, log=log, **launch)
+        ckpt = steps.train(
+            out / f"det{r}",
+            *shards_args(images, labels),
+            "--init",
+            ckpt,
+            "--config",
+            CFG / "paper-detector-adapted.toml",
+            *t,
+            log=log,
+            **launch,
+        )
     labels = label_all(train, ckpt, "joint", q, device, log)
-    ckpt = steps.train(out / "joint", *shards_args(train, labels), "--init", ckpt, "--stage", "joint",
-                       "--config", CFG / "paper-joint.toml", *t, log=log, **launch)
+    ckpt = steps.train(
+        out / "joint",
+        *shards_args(train, labels),
+        "--init",
+        ckpt,
+        "--stage",
+        "joint",
+        "--config",
+        CFG / "paper-joint.toml",
+        *t,
+        log=log,
+        **launch,
+    )
 
     reports = {}
     for s in test:
-        ev = steps.evaluate(s, out / f"eval-{s.name}", "ours,sift,orb,akaze,brisk", "--checkpoint", ckpt,
-                            "--device", device, *q["eval_args"], log=log)
+        ev = steps.evaluate(
+            s,
+            out / f"eval-{s.name}",
+            "ours,sift,orb,akaze,brisk",
+            "--checkpoint",
+            ckpt,
+            "--device",
+            device,
+            *q["eval_args"],
+            log=log,
+        )
         reports[s.name] = str(ev / "report.md")
     summary = {"checkpoint": str(ckpt), "reports": reports, "seconds": round(time.perf_counter() - t0, 1)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -137,17 +250,33 @@ def main(out, g2d_dirs, kitti_root, device, nproc, workers, quick):
 
 def paper_sizes() -> dict:
     """The paper's scale (section 6.1/6.2); steps and batch sizes come from configs/paper-*.toml."""
-    return {"fisheye_size": 640, "size": 320, "rotations": 1, "test_fraction": 0.02, "shapes": 2_400_000, "shapes_size": 320,
-            "kitti_args": ["--sampling", "stride", "--stride", 10, "--test-count", 600],
-            "label_args": [], "train_args": [], "eval_args": []}
+    return {
+        "fisheye_size": 640,
+        "size": 320,
+        "rotations": 1,
+        "test_fraction": 0.02,
+        "shapes": 2_400_000,
+        "shapes_size": 320,
+        "kitti_args": ["--sampling", "stride", "--stride", 10, "--test-count", 600],
+        "label_args": [],
+        "train_args": [],
+        "eval_args": [],
+    }
 
 
 def quick_sizes() -> dict:
-    return {"fisheye_size": 128, "size": 64, "rotations": 2, "test_fraction": 0.5, "shapes": 32, "shapes_size": 64,
-            "kitti_args": ["--sampling", "stride", "--stride", 10, "--test-count", 4, "--split-block", 2],
-            "label_args": ["--num-homographies", 2],
-            "train_args": ["--model", "tiny", "--steps", 2, "--batch-size", 2, "--workers", 0],
-            "eval_args": ["--figures", 1]}
+    return {
+        "fisheye_size": 128,
+        "size": 64,
+        "rotations": 2,
+        "test_fraction": 0.5,
+        "shapes": 32,
+        "shapes_size": 64,
+        "kitti_args": ["--sampling", "stride", "--stride", 10, "--test-count", 4, "--split-block", 2],
+        "label_args": ["--num-homographies", 2],
+        "train_args": ["--model", "tiny", "--steps", 2, "--batch-size", 2, "--workers", 0],
+        "eval_args": ["--figures", 1],
+    }
 
 
 if __name__ == "__main__":

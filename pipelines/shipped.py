@@ -61,36 +61,88 @@ SCALED_PEERS = "sift@2,aliked-n16@2"  # the peers with the shipped model's fishe
 
 def sizes(quick: bool) -> dict:
     if quick:
-        return dict(rot_o3d=1, rot_humus=1, rot_val=1, rot_test=1, steps=2, abl_steps=1, persp_o3d=1, persp_humus=1, limit=1,
-                    humus=False, test_locs=TEST_O3D[:1], train_cams=["equi185", "kb"], val_cams=["equi190"], test_cams=["equi190", "ds"],
-                    peers="sift,aliked-t16", scaled="sift@2")
-    return dict(rot_o3d=12, rot_humus=6, rot_val=3, rot_test=2, steps=800, abl_steps=200, persp_o3d=60, persp_humus=30, limit=0,
-                humus=True, test_locs=TEST_O3D, train_cams=list(TRAIN_CAMERAS), val_cams=list(VAL_CAMERAS), test_cams=list(TEST_CAMERAS),
-                peers=PEERS, scaled=SCALED_PEERS)
+        return dict(
+            rot_o3d=1,
+            rot_humus=1,
+            rot_val=1,
+            rot_test=1,
+            steps=2,
+            abl_steps=1,
+            persp_o3d=1,
+            persp_humus=1,
+            limit=1,
+            humus=False,
+            test_locs=TEST_O3D[:1],
+            train_cams=["equi185", "kb"],
+            val_cams=["equi190"],
+            test_cams=["equi190", "ds"],
+            peers="sift,aliked-t16",
+            scaled="sift@2",
+        )
+    return dict(
+        rot_o3d=12,
+        rot_humus=6,
+        rot_val=3,
+        rot_test=2,
+        steps=800,
+        abl_steps=200,
+        persp_o3d=60,
+        persp_humus=30,
+        limit=0,
+        humus=True,
+        test_locs=TEST_O3D,
+        train_cams=list(TRAIN_CAMERAS),
+        val_cams=list(VAL_CAMERAS),
+        test_cams=list(TEST_CAMERAS),
+        peers=PEERS,
+        scaled=SCALED_PEERS,
+    )
 
 
 def hybrid_set(cubes: Path, out: Path, name: str, cam: list, seed: int, rotations: int, log, extra=()) -> Path:
-    fe = steps.cubemap2fisheye(cubes, out / f"fe-{name}", *cam, "--rotations", rotations, "--max-tilt", 30, "--seed", seed, log=log)
-    return steps.shard_set("sample-perspectives", fe, out / f"h-{name}", "--k", 5, "--size", 320, "--seed", seed, *extra, log=log)
+    fe = steps.cubemap2fisheye(
+        cubes, out / f"fe-{name}", *cam, "--rotations", rotations, "--max-tilt", 30, "--seed", seed, log=log
+    )
+    return steps.shard_set(
+        "sample-perspectives", fe, out / f"h-{name}", "--k", 5, "--size", 320, "--seed", seed, *extra, log=log
+    )
 
 
 def finetune(out: Path, shards: list[Path], n_steps: int, log) -> Path:
-    return steps.train(out, *[a for s in shards for a in ("--shards", s)], "--steps", n_steps, "--seed", 0, log=log, command="finetune")
+    return steps.train(
+        out, *[a for s in shards for a in ("--shards", s)], "--steps", n_steps, "--seed", 0, log=log, command="finetune"
+    )
 
 
 def calibrate(ckpt: Path, val_sets: list[Path], limit: int, log, *opts) -> Path:
     """``hybrid-train calibrate`` into ``calibrated.pt`` beside the checkpoint (skipped when it exists)."""
     out = ckpt.parent / "calibrated.pt"
     if not steps.done(out, "calibrated checkpoint"):
-        steps.run("hybrid-train", "calibrate", ckpt, *[a for s in val_sets for a in ("--shards", s)], "--limit", limit, *opts,
-                  "--out", out, log=log)
+        steps.run(
+            "hybrid-train",
+            "calibrate",
+            ckpt,
+            *[a for s in val_sets for a in ("--shards", s)],
+            "--limit",
+            limit,
+            *opts,
+            "--out",
+            out,
+            log=log,
+        )
     return out
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--out", type=click.Path(path_type=Path), default=Path("runs/shipped"), show_default=True, help="Output folder.")
-@click.option("--panoramas", type=click.Path(path_type=Path), default=None,
-              help="Folder of the Humus cube maps (default: OUT/panoramas, fetched by pipelines.fetch_panoramas).")
+@click.option(
+    "--out", type=click.Path(path_type=Path), default=Path("runs/shipped"), show_default=True, help="Output folder."
+)
+@click.option(
+    "--panoramas",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Folder of the Humus cube maps (default: OUT/panoramas, fetched by pipelines.fetch_panoramas).",
+)
 @click.option("--write-docs", is_flag=True, help="Rewrite docs/results.md from this run's results.")
 @click.option("--install", is_flag=True, help="Copy the calibrated model (fp16) to hybridpoint/weights/ (what ships).")
 @click.option("--quick", is_flag=True, help="Smoke-test sizes: a few steps on a few images.")
@@ -113,7 +165,12 @@ def main(out: Path, panoramas: Path | None, write_docs: bool, install: bool, qui
     if q["humus"]:
         humus = panoramas or out / "panoramas"
         if not (humus / "sources.json").is_file():
-            steps.run("python -m pipelines.fetch_panoramas", humus, log=log, argv=[sys.executable, "-m", "pipelines.fetch_panoramas"])
+            steps.run(
+                "python -m pipelines.fetch_panoramas",
+                humus,
+                log=log,
+                argv=[sys.executable, "-m", "pipelines.fetch_panoramas"],
+            )
     train_sets = []  # per camera: the Open3D set, then the Humus set (the order the shipped model saw them)
     for i, (name, cam) in enumerate(TRAIN_CAMERAS.items()):
         if name not in q["train_cams"]:
@@ -121,10 +178,16 @@ def main(out: Path, panoramas: Path | None, write_docs: bool, install: bool, qui
         train_sets.append(hybrid_set(train_cubes, out, f"train-{name}", cam, 1 + i, q["rot_o3d"], log))
         if humus is not None:
             train_sets.append(hybrid_set(humus, out, f"trainx-{name}", cam, 11 + i, q["rot_humus"], log))
-    val_sets = [hybrid_set(train_cubes, out, f"val-{n}", cam, 201 + i, q["rot_val"], log)
-                for i, (n, cam) in enumerate(VAL_CAMERAS.items()) if n in q["val_cams"]]
-    test_sets = {n: hybrid_set(test_cubes, out, f"test-{n}", cam, 101 + i, q["rot_test"], log)
-                 for i, (n, cam) in enumerate(TEST_CAMERAS.items()) if n in q["test_cams"]}
+    val_sets = [
+        hybrid_set(train_cubes, out, f"val-{n}", cam, 201 + i, q["rot_val"], log)
+        for i, (n, cam) in enumerate(VAL_CAMERAS.items())
+        if n in q["val_cams"]
+    ]
+    test_sets = {
+        n: hybrid_set(test_cubes, out, f"test-{n}", cam, 101 + i, q["rot_test"], log)
+        for i, (n, cam) in enumerate(TEST_CAMERAS.items())
+        if n in q["test_cams"]
+    }
 
     # 2. the model: fine-tune, then choose the detection threshold on validation pairs
     ckpt = finetune(out / "ft-main", train_sets, q["steps"], log)
@@ -135,17 +198,56 @@ def main(out: Path, panoramas: Path | None, write_docs: bool, install: bool, qui
     for cubes, name, rot, seed in ((train_cubes, "o3d", q["persp_o3d"], 21), (humus, "humus", q["persp_humus"], 22)):
         if cubes is None:
             continue
-        fe = steps.cubemap2fisheye(cubes, out / f"fe-persp-{name}", "--model", "pinhole", "--fov", 120, "--size", 640,
-                                   "--rotations", rot, "--max-tilt", 30, "--seed", seed, log=log)
-        persp.append(steps.shard_set("sample-perspectives", fe, out / f"h-persp-{name}", "--k", 5, "--size", 320, "--seed", 23,
-                                     "--config", REPO / "configs" / "perspective-only-views.toml", log=log))
+        fe = steps.cubemap2fisheye(
+            cubes,
+            out / f"fe-persp-{name}",
+            "--model",
+            "pinhole",
+            "--fov",
+            120,
+            "--size",
+            640,
+            "--rotations",
+            rot,
+            "--max-tilt",
+            30,
+            "--seed",
+            seed,
+            log=log,
+        )
+        persp.append(
+            steps.shard_set(
+                "sample-perspectives",
+                fe,
+                out / f"h-persp-{name}",
+                "--k",
+                5,
+                "--size",
+                320,
+                "--seed",
+                23,
+                "--config",
+                REPO / "configs" / "perspective-only-views.toml",
+                log=log,
+            )
+        )
     abl_persp = finetune(out / "abl-persp", persp, q["abl_steps"], log)
     abl_hybrid = finetune(out / "abl-hybrid", train_sets, q["abl_steps"], log)
-    abl = {name: calibrate(ck, val_sets, q["limit"], log) for name, ck in (("abl-persp", abl_persp), ("abl-hybrid", abl_hybrid))}
+    abl = {
+        name: calibrate(ck, val_sets, q["limit"], log)
+        for name, ck in (("abl-persp", abl_persp), ("abl-hybrid", abl_hybrid))
+    }
 
     # 4. evaluation on the held-out locations, one set per fisheye model
-    methods = ",".join([f"ours={calibrated}", q["peers"], q["scaled"], f"hybrid-{q['abl_steps']}={abl['abl-hybrid']}",
-                        f"persp-only-{q['abl_steps']}={abl['abl-persp']}"])
+    methods = ",".join(
+        [
+            f"ours={calibrated}",
+            q["peers"],
+            q["scaled"],
+            f"hybrid-{q['abl_steps']}={abl['abl-hybrid']}",
+            f"persp-only-{q['abl_steps']}={abl['abl-persp']}",
+        ]
+    )
     evals = {n: steps.evaluate(s, out / f"eval-{n}", methods, "--threads", 0, log=log) for n, s in test_sets.items()}
 
     # 5. report

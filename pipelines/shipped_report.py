@@ -53,9 +53,14 @@ def tables(evals: dict[str, Path]) -> dict:
     peers = [m for m in PEER_NATIVE if m in out["all"]]
     if "ours" in out["all"] and peers:
         best = max(peers, key=lambda m: out["all"][m]["mms@3"] or 0.0)
-        out["claim"] = {"best_peer": best, "best_peer_mms@3": out["all"][best]["mms@3"], "ours_mms@3": out["all"]["ours"]["mms@3"],
-                        "ratio": out["all"]["ours"]["mms@3"] / out["all"][best]["mms@3"],
-                        "ours_correct@3": out["all"]["ours"]["correct@3"], "sift_correct@3": out["all"].get("sift", {}).get("correct@3")}
+        out["claim"] = {
+            "best_peer": best,
+            "best_peer_mms@3": out["all"][best]["mms@3"],
+            "ours_mms@3": out["all"]["ours"]["mms@3"],
+            "ratio": out["all"]["ours"]["mms@3"] / out["all"][best]["mms@3"],
+            "ours_correct@3": out["all"]["ours"]["correct@3"],
+            "sift_correct@3": out["all"].get("sift", {}).get("correct@3"),
+        }
     return out
 
 
@@ -87,55 +92,107 @@ def render(evals: dict[str, Path], out_dir: Path, checkpoint: Path, seconds: flo
     ]
     c = t.get("claim")
     if c:
-        L += [f"**Claim.** MMS@3 of ours {c['ours_mms@3']:.3f} against the best native peer ({c['best_peer']}, "
-              f"{c['best_peer_mms@3']:.3f}): **{c['ratio']:.2f}x**; correct matches per pair {c['ours_correct@3']:.1f} "
-              f"against SIFT's {c['sift_correct@3']:.1f}.", ""]
+        L += [
+            f"**Claim.** MMS@3 of ours {c['ours_mms@3']:.3f} against the best native peer ({c['best_peer']}, "
+            f"{c['best_peer_mms@3']:.3f}): **{c['ratio']:.2f}x**; correct matches per pair {c['ours_correct@3']:.1f} "
+            f"against SIFT's {c['sift_correct@3']:.1f}.",
+            "",
+        ]
     a = t["all"]
     notes = []
     if "ours" in a and "aliked-n16@2" in a:
-        notes.append(f"- Training's share: ours {a['ours']['mms@3']:.3f} against `aliked-n16@2` {a['aliked-n16@2']['mms@3']:.3f} (the published "
-                     "weights with the same fisheye rule, at ALIKED's own threshold) in MMS@3; correct matches "
-                     f"{a['ours']['correct@3']:.1f} against {a['aliked-n16@2']['correct@3']:.1f}: ours keeps fewer, more precise matches "
-                     f"(precision@3 {a['ours']['precision@3']:.3f} against {a['aliked-n16@2']['precision@3']:.3f}).")
-        notes.append(f"- Upsampling's share: `aliked-n16@2` {a['aliked-n16@2']['mms@3']:.3f} against `aliked-n16` {a['aliked-n16']['mms@3']:.3f}; "
-                     f"SIFT gains nothing from it (`sift@2` {a['sift@2']['mms@3']:.3f}).")
+        notes.append(
+            f"- Training's share: ours {a['ours']['mms@3']:.3f} against `aliked-n16@2` {a['aliked-n16@2']['mms@3']:.3f} (the published "
+            "weights with the same fisheye rule, at ALIKED's own threshold) in MMS@3; correct matches "
+            f"{a['ours']['correct@3']:.1f} against {a['aliked-n16@2']['correct@3']:.1f}: ours keeps fewer, more precise matches "
+            f"(precision@3 {a['ours']['precision@3']:.3f} against {a['aliked-n16@2']['precision@3']:.3f})."
+        )
+        notes.append(
+            f"- Upsampling's share: `aliked-n16@2` {a['aliked-n16@2']['mms@3']:.3f} against `aliked-n16` {a['aliked-n16']['mms@3']:.3f}; "
+            f"SIFT gains nothing from it (`sift@2` {a['sift@2']['mms@3']:.3f})."
+        )
     hy = [m for m in methods if m.startswith("hybrid-")]
     pe = [m for m in methods if m.startswith("persp-only-")]
     if hy and pe:
-        d = {g: t["group"][g][hy[0]]["mms@3"] - t["group"][g][pe[0]]["mms@3"] for g in GROUPS if t["group"][g][hy[0]]["mms@3"] is not None}
-        notes.append(f"- Ablation: hybrid minus perspective-only MMS@3 = {a[hy[0]]['mms@3'] - a[pe[0]]['mms@3']:+.3f} on all pairs; per view angle "
-                     + ", ".join(f"{g} {v:+.3f}" for g, v in d.items()) + "; per fisheye model "
-                     + ", ".join(f"{k} {t['camera'][k][hy[0]]['mms@3'] - t['camera'][k][pe[0]]['mms@3']:+.3f}" for k in t["camera"]) + ".")
+        d = {
+            g: t["group"][g][hy[0]]["mms@3"] - t["group"][g][pe[0]]["mms@3"]
+            for g in GROUPS
+            if t["group"][g][hy[0]]["mms@3"] is not None
+        }
+        notes.append(
+            f"- Ablation: hybrid minus perspective-only MMS@3 = {a[hy[0]]['mms@3'] - a[pe[0]]['mms@3']:+.3f} on all pairs; per view angle "
+            + ", ".join(f"{g} {v:+.3f}" for g, v in d.items())
+            + "; per fisheye model "
+            + ", ".join(
+                f"{k} {t['camera'][k][hy[0]]['mms@3'] - t['camera'][k][pe[0]]['mms@3']:+.3f}" for k in t["camera"]
+            )
+            + "."
+        )
     if notes:
         L += ["**Reading.**", "", *notes, ""]
-    L += ["## All test pairs", "", "| Method | MMS@3 | MMS@5 | Rep@3 | Rep@5 | Precision@3 | Matches | Correct@3 |", "|---|---|---|---|---|---|---|---|"]
+    L += [
+        "## All test pairs",
+        "",
+        "| Method | MMS@3 | MMS@5 | Rep@3 | Rep@5 | Precision@3 | Matches | Correct@3 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for m in methods:
         a = t["all"][m]
-        L.append(f"| {m} | {_f(a['mms@3'])} | {_f(a['mms@5'])} | {_f(a['rep@3'])} | {_f(a['rep@5'])} | {_f(a['precision@3'])} | "
-                 f"{_f(a['matches'], 1)} | {_f(a['correct@3'], 1)} |")
+        L.append(
+            f"| {m} | {_f(a['mms@3'])} | {_f(a['mms@5'])} | {_f(a['rep@3'])} | {_f(a['rep@5'])} | {_f(a['precision@3'])} | "
+            f"{_f(a['matches'], 1)} | {_f(a['correct@3'], 1)} |"
+        )
     L += ["", "## Per fisheye model (MMS@3; correct matches per pair in brackets)", ""]
     cams = list(t["camera"])
     L += ["| Method | " + " | ".join(CAMERA_NAMES.get(k, k) for k in cams) + " |", "|---" * (len(cams) + 1) + "|"]
     for m in methods:
-        L.append(f"| {m} | " + " | ".join(f"{_f(t['camera'][k][m]['mms@3'])} ({_f(t['camera'][k][m]['correct@3'], 1)})" for k in cams) + " |")
+        L.append(
+            f"| {m} | "
+            + " | ".join(f"{_f(t['camera'][k][m]['mms@3'])} ({_f(t['camera'][k][m]['correct@3'], 1)})" for k in cams)
+            + " |"
+        )
     L += ["", "## Per view angle (the view axis' angle off the fisheye axis; MMS@3, correct matches in brackets)", ""]
-    L += ["| Method | " + " | ".join(f"{g} ({t['group'][g][methods[0]]['pairs']} pairs)" for g in GROUPS) + " |", "|---" * (len(GROUPS) + 1) + "|"]
+    L += [
+        "| Method | " + " | ".join(f"{g} ({t['group'][g][methods[0]]['pairs']} pairs)" for g in GROUPS) + " |",
+        "|---" * (len(GROUPS) + 1) + "|",
+    ]
     for m in methods:
-        L.append(f"| {m} | " + " | ".join(f"{_f(t['group'][g][m]['mms@3'])} ({_f(t['group'][g][m]['correct@3'], 1)})" for g in GROUPS) + " |")
+        L.append(
+            f"| {m} | "
+            + " | ".join(f"{_f(t['group'][g][m]['mms@3'])} ({_f(t['group'][g][m]['correct@3'], 1)})" for g in GROUPS)
+            + " |"
+        )
     hy = [m for m in methods if m.startswith("hybrid-")]
     pe = [m for m in methods if m.startswith("persp-only-")]
     if hy and pe:
         h, p = hy[0], pe[0]
-        L += ["", "## The paper's ablation: hybrid views against perspective-only views", "",
-              f"`{h}` and `{p}`: the same recipe (ALIKED-n16, the same losses, {h.split('-')[-1]} steps, the same seed, threshold",
-              "chosen the same way on the same validation pairs), the same scenes and the same number of training samples;",
-              f"`{h}` trains on fisheye images and views through hybrid homographies, `{p}` on 120-degree pinhole images and",
-              "views through planar homographies (configs/perspective-only-views.toml). MMS@3 (correct matches):", "",
-              "| Model | all | " + " | ".join(GROUPS) + " | " + " | ".join(cams) + " |", "|---" * (2 + len(GROUPS) + len(cams)) + "|"]
+        L += [
+            "",
+            "## The paper's ablation: hybrid views against perspective-only views",
+            "",
+            f"`{h}` and `{p}`: the same recipe (ALIKED-n16, the same losses, {h.split('-')[-1]} steps, the same seed, threshold",
+            "chosen the same way on the same validation pairs), the same scenes and the same number of training samples;",
+            f"`{h}` trains on fisheye images and views through hybrid homographies, `{p}` on 120-degree pinhole images and",
+            "views through planar homographies (configs/perspective-only-views.toml). MMS@3 (correct matches):",
+            "",
+            "| Model | all | " + " | ".join(GROUPS) + " | " + " | ".join(cams) + " |",
+            "|---" * (2 + len(GROUPS) + len(cams)) + "|",
+        ]
         for m in (h, p):
-            L.append(f"| {m} | {_f(t['all'][m]['mms@3'])} ({_f(t['all'][m]['correct@3'], 1)}) | "
-                     + " | ".join(f"{_f(t['group'][g][m]['mms@3'])} ({_f(t['group'][g][m]['correct@3'], 1)})" for g in GROUPS) + " | "
-                     + " | ".join(f"{_f(t['camera'][k][m]['mms@3'])}" for k in cams) + " |")
-    L += ["", f"Shipped checkpoint: `OUT/ft-main/{Path(checkpoint).name}` (`--install` copies it to `hybridpoint/weights/`); per-camera",
-          "reports with match figures: `OUT/eval-*/report.md`, `OUT/eval-*/figures/`; all numbers: `OUT/results-summary.json`", "(OUT = the pipeline's `--out`).", ""]
+            L.append(
+                f"| {m} | {_f(t['all'][m]['mms@3'])} ({_f(t['all'][m]['correct@3'], 1)}) | "
+                + " | ".join(
+                    f"{_f(t['group'][g][m]['mms@3'])} ({_f(t['group'][g][m]['correct@3'], 1)})" for g in GROUPS
+                )
+                + " | "
+                + " | ".join(f"{_f(t['camera'][k][m]['mms@3'])}" for k in cams)
+                + " |"
+            )
+    L += [
+        "",
+        f"Shipped checkpoint: `OUT/ft-main/{Path(checkpoint).name}` (`--install` copies it to `hybridpoint/weights/`); per-camera",
+        "reports with match figures: `OUT/eval-*/report.md`, `OUT/eval-*/figures/`; all numbers: `OUT/results-summary.json`",
+        "(OUT = the pipeline's `--out`).",
+        "",
+    ]
     return "\n".join(L)

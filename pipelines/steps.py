@@ -27,8 +27,15 @@ ENTRY = {
 
 def torchrun(nproc: int) -> list[str]:
     """``torchrun --nproc_per_node N -m hybridpoint.train`` (same options as ``hybrid-train train``)."""
-    return [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-            "-m", "hybridpoint.train"]
+    return [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        f"--nproc_per_node={nproc}",
+        "-m",
+        "hybridpoint.train",
+    ]
 
 
 def run(tool: str, *args, log: Path | None = None, argv: list[str] | None = None) -> None:
@@ -91,8 +98,14 @@ def train(out: Path, *opts, log=None, nproc: int = 1, command: str = "train") ->
         return ckpt
     resume = ["--resume"] if ckpt.exists() else []
     if nproc > 1:
-        run(f"torchrun --nproc_per_node {nproc} -m hybridpoint.train", "--out", out, *(resume or opts),
-            log=log, argv=torchrun(nproc))
+        run(
+            f"torchrun --nproc_per_node {nproc} -m hybridpoint.train",
+            "--out",
+            out,
+            *(resume or opts),
+            log=log,
+            argv=torchrun(nproc),
+        )
     else:
         run("hybrid-train", command, "--out", out, *(resume or opts), log=log)
     final.write_text(json.dumps({"checkpoint": str(ckpt)}) + "\n")

@@ -23,7 +23,11 @@ def shared_dir(tmp_path_factory) -> Path:
         return Path(os.environ["HYBRIDPOINT_SHARED"])
     root = tmp_path_factory.mktemp("fixtures")
     (root / "data").mkdir()
-    for name, src in (("cubemaps", SAMPLE_DATA / "cubemaps"), ("calib", SAMPLE_DATA / "calib"), ("orientation", TEST_DATA / "orientation")):
+    for name, src in (
+        ("cubemaps", SAMPLE_DATA / "cubemaps"),
+        ("calib", SAMPLE_DATA / "calib"),
+        ("orientation", TEST_DATA / "orientation"),
+    ):
         os.symlink(src, root / "data" / name)
     return root
 

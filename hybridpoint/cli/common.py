@@ -55,7 +55,7 @@ def run_cli(cmd: click.Command, prog: str, argv=None) -> None:
 
 
 def parse_size(value: str, min_side: int = 2, option: str = "--size") -> tuple[int, int]:
-    """"320" -> (320, 320); "320x240" -> (320, 240) (width x height); InputError otherwise."""
+    """ "320" -> (320, 320); "320x240" -> (320, 240) (width x height); InputError otherwise."""
     try:
         parts = [int(p) for p in str(value).lower().split("x")]
     except ValueError:

@@ -10,18 +10,69 @@ from .common import run_cli
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("fisheye", type=click.Path(dir_okay=False))
 @click.argument("perspective", type=click.Path(dir_okay=False))
-@click.option("--camera", "camera_path", required=True, type=click.Path(dir_okay=False), help="Fisheye camera: camera JSON, OCamCalib calib_results.txt or KITTI-360 yaml.")
-@click.option("--checkpoint", default=None, help="HybridPoint checkpoint for --method ours (default: the shipped model).")
-@click.option("--method", default="ours", show_default=True, help="ours, sift, orb, akaze, brisk (or LABEL=CHECKPOINT).")
-@click.option("--perspective-K", "perspective_k", default=None, help="Perspective intrinsics: fx,fy,cx,cy or a JSON file (needed by --estimate).")
-@click.option("--estimate", is_flag=True, help="Fit the ray-space homography (or rotation) with RANSAC on rays; report inliers.")
-@click.option("--model", type=click.Choice(["homography", "rotation"]), default="homography", show_default=True, help="What --estimate fits.")
-@click.option("--threshold", type=float, default=3.0, show_default=True, help="RANSAC inlier threshold, perspective pixels.")
+@click.option(
+    "--camera",
+    "camera_path",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Fisheye camera: camera JSON, OCamCalib calib_results.txt or KITTI-360 yaml.",
+)
+@click.option(
+    "--checkpoint", default=None, help="HybridPoint checkpoint for --method ours (default: the shipped model)."
+)
+@click.option(
+    "--method", default="ours", show_default=True, help="ours, sift, orb, akaze, brisk (or LABEL=CHECKPOINT)."
+)
+@click.option(
+    "--perspective-K",
+    "perspective_k",
+    default=None,
+    help="Perspective intrinsics: fx,fy,cx,cy or a JSON file (needed by --estimate).",
+)
+@click.option(
+    "--estimate", is_flag=True, help="Fit the ray-space homography (or rotation) with RANSAC on rays; report inliers."
+)
+@click.option(
+    "--model",
+    type=click.Choice(["homography", "rotation"]),
+    default="homography",
+    show_default=True,
+    help="What --estimate fits.",
+)
+@click.option(
+    "--threshold", type=float, default=3.0, show_default=True, help="RANSAC inlier threshold, perspective pixels."
+)
 @click.option("--max-fisheye", type=int, default=1000, show_default=True, help="Top fisheye keypoints by score.")
 @click.option("--max-perspective", type=int, default=300, show_default=True, help="Top perspective keypoints by score.")
-@click.option("--threads", type=int, default=0, show_default=True, help="Torch CPU threads for learned methods; 0 = auto (idle CPUs by load average, or OMP_NUM_THREADS).")
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder (matches.json, matches.png).")
-def match_cmd(fisheye, perspective, camera_path, checkpoint, method, perspective_k, estimate, model, threshold, max_fisheye, max_perspective, threads, out_dir):
+@click.option(
+    "--threads",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Torch CPU threads for learned methods; 0 = auto (idle CPUs by load average, or OMP_NUM_THREADS).",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Output folder (matches.json, matches.png).",
+)
+def match_cmd(
+    fisheye,
+    perspective,
+    camera_path,
+    checkpoint,
+    method,
+    perspective_k,
+    estimate,
+    model,
+    threshold,
+    max_fisheye,
+    max_perspective,
+    threads,
+    out_dir,
+):
     """Detect, describe and match keypoints between a fisheye and a perspective image.
 
     Prints the number of matches; writes OUT/matches.json and OUT/matches.png.
@@ -40,10 +91,18 @@ def match_cmd(fisheye, perspective, camera_path, checkpoint, method, perspective
     K = parse_K(perspective_k) if perspective_k else None
     if method.strip() not in OPENCV_METHODS:  # OpenCV methods never import torch
         configure_torch_threads(threads)
-    cfg = MatchConfig(method=method, checkpoint=checkpoint or "", max_fisheye=max_fisheye, max_perspective=max_perspective,
-                      estimate=estimate, estimate_cfg=EstimateConfig(model=model, threshold_px=threshold))
+    cfg = MatchConfig(
+        method=method,
+        checkpoint=checkpoint or "",
+        max_fisheye=max_fisheye,
+        max_perspective=max_perspective,
+        estimate=estimate,
+        estimate_cfg=EstimateConfig(model=model, threshold_px=threshold),
+    )
     res = match_images(fisheye, perspective, camera_path, out_dir, cfg, K)
-    click.echo(f"{res['num_matches']} matches ({res['keypoints'][0]} fisheye / {res['keypoints'][1]} perspective keypoints)")
+    click.echo(
+        f"{res['num_matches']} matches ({res['keypoints'][0]} fisheye / {res['keypoints'][1]} perspective keypoints)"
+    )
     if "estimate" in res:
         e = res["estimate"]
         err = "n/a" if e["mean_inlier_error_px"] is None else f"{e['mean_inlier_error_px']:.2f}"

@@ -64,12 +64,25 @@ def _overrides(**opts) -> dict:
 
 
 @cli.command("train", context_settings=CONTEXT)
-@click.option("--shards", multiple=True, type=click.Path(path_type=Path), help="Shard set folder (repeat for several sets).")
+@click.option(
+    "--shards", multiple=True, type=click.Path(path_type=Path), help="Shard set folder (repeat for several sets)."
+)
 @click.option("--labels", multiple=True, help="Label folder per --shards set, in the same order ('' for a shapes set).")
-@click.option("--stage", type=click.Choice(["detector", "joint"]), help="Training stage (default: the config's, detector).")
-@click.option("--config", "config_path", type=click.Path(path_type=Path), help="TOML (or JSON) config merged over the defaults.")
-@click.option("--out", required=True, type=click.Path(path_type=Path), help="Run folder: checkpoint.pt, config.json, metrics.jsonl.")
-@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint (its config.json is the base).")
+@click.option(
+    "--stage", type=click.Choice(["detector", "joint"]), help="Training stage (default: the config's, detector)."
+)
+@click.option(
+    "--config", "config_path", type=click.Path(path_type=Path), help="TOML (or JSON) config merged over the defaults."
+)
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Run folder: checkpoint.pt, config.json, metrics.jsonl.",
+)
+@click.option(
+    "--resume", is_flag=True, help="Continue the run in --out from its checkpoint (its config.json is the base)."
+)
 @click.option("--init", help="Start from the weights of this checkpoint.")
 @click.option("--model", help="Model preset: paper, small, tiny, superpoint.")
 @click.option("--steps", type=int, help="Total optimiser steps.")
@@ -145,12 +158,28 @@ def label_cmd(set_dir, checkpoint, name, out, config_path, num_homographies, dev
 
 
 @cli.command("finetune", context_settings=CONTEXT)
-@click.option("--shards", multiple=True, type=click.Path(path_type=Path), help="Hybrid shard set (repeat for several sets).")
-@click.option("--config", "config_path", type=click.Path(path_type=Path), help="TOML (or JSON) FinetuneConfig merged over the defaults.")
-@click.option("--out", required=True, type=click.Path(path_type=Path), help="Run folder: checkpoint.pt, config.json, metrics.jsonl.")
-@click.option("--resume", is_flag=True, help="Continue the run in --out from its checkpoint (its config.json is the base).")
+@click.option(
+    "--shards", multiple=True, type=click.Path(path_type=Path), help="Hybrid shard set (repeat for several sets)."
+)
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(path_type=Path),
+    help="TOML (or JSON) FinetuneConfig merged over the defaults.",
+)
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Run folder: checkpoint.pt, config.json, metrics.jsonl.",
+)
+@click.option(
+    "--resume", is_flag=True, help="Continue the run in --out from its checkpoint (its config.json is the base)."
+)
 @click.option("--variant", help="aliked-t16, aliked-n16, aliked-n16rot or aliked-n32. [aliked-n16]")
-@click.option("--init", help="Initial weights: an ALIKED .pth or a hybridpoint checkpoint (default: the published weights).")
+@click.option(
+    "--init", help="Initial weights: an ALIKED .pth or a hybridpoint checkpoint (default: the published weights)."
+)
 @click.option("--steps", type=int, help="Total optimiser steps (one fisheye image per step).")
 @click.option("--lr", type=float, help="Peak learning rate (Adam, warm-up then cosine).")
 @click.option("--seed", type=int, help="Seed of every random draw.")
@@ -185,11 +214,27 @@ def finetune_cmd(shards, config_path, out, resume, **opts):
 
 @cli.command("calibrate", context_settings=CONTEXT)
 @click.argument("checkpoint", type=click.Path(path_type=Path))
-@click.option("--shards", multiple=True, required=True, type=click.Path(path_type=Path), help="Validation hybrid set (training locations; repeat).")
-@click.option("--out", required=True, type=click.Path(path_type=Path), help="Checkpoint to write, with the chosen threshold.")
-@click.option("--thresholds", default=None, help="Comma list of candidate thresholds. [0.03,0.05,0.075,0.1,0.15,0.2,0.3]")
+@click.option(
+    "--shards",
+    multiple=True,
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Validation hybrid set (training locations; repeat).",
+)
+@click.option(
+    "--out", required=True, type=click.Path(path_type=Path), help="Checkpoint to write, with the chosen threshold."
+)
+@click.option(
+    "--thresholds", default=None, help="Comma list of candidate thresholds. [0.03,0.05,0.075,0.1,0.15,0.2,0.3]"
+)
 @click.option("--limit", type=int, default=0, show_default=True, help="Samples per set (0 = all).")
-@click.option("--min-correct-vs-sift", type=float, default=1.2, show_default=True, help="Keep thresholds with at least this many times SIFT's correct matches.")
+@click.option(
+    "--min-correct-vs-sift",
+    type=float,
+    default=1.2,
+    show_default=True,
+    help="Keep thresholds with at least this many times SIFT's correct matches.",
+)
 @click.option("--half", is_flag=True, help="Store the weights as float16 (the shipped model).")
 def calibrate_cmd(checkpoint, shards, out, thresholds, limit, min_correct_vs_sift, half):
     """Choose the detection threshold of a fine-tuned (aliked-family) checkpoint on validation pairs.

@@ -47,9 +47,13 @@ class EstimateResult:
     def to_dict(self) -> dict:
         e = self.errors_px[self.inliers]
         return {
-            "model": self.model, "matrix": self.matrix.tolist(), "inliers": self.num_inliers,
-            "matches": int(self.inliers.size), "mean_inlier_error_px": float(e.mean()) if e.size else None,
-            "iterations": self.iterations, "inlier_mask": [bool(b) for b in self.inliers],
+            "model": self.model,
+            "matrix": self.matrix.tolist(),
+            "inliers": self.num_inliers,
+            "matches": int(self.inliers.size),
+            "mean_inlier_error_px": float(e.mean()) if e.size else None,
+            "iterations": self.iterations,
+            "inlier_mask": [bool(b) for b in self.inliers],
         }
 
 
@@ -150,7 +154,9 @@ def _draw_samples(rng: np.random.Generator, n: int, size: int, count: int) -> np
 RANSAC_BATCH = 256  # hypotheses fitted and scored per vectorised round (bounded by N, see below)
 
 
-def estimate_from_rays(r1: np.ndarray, x2: np.ndarray, K: np.ndarray, cfg: EstimateConfig | None = None) -> EstimateResult:
+def estimate_from_rays(
+    r1: np.ndarray, x2: np.ndarray, K: np.ndarray, cfg: EstimateConfig | None = None
+) -> EstimateResult:
     """RANSAC fit of x2 ~ K M r1 from fisheye rays r1 (N, 3) and perspective pixels x2 (N, 2).
 
     Vectorised: hypotheses are drawn, fitted (batched SVD) and scored against all
@@ -223,7 +229,9 @@ def estimate_from_rays(r1: np.ndarray, x2: np.ndarray, K: np.ndarray, cfg: Estim
     return EstimateResult(cfg.model, best, inl, err, it)
 
 
-def estimate_between_cameras(x1: np.ndarray, x2: np.ndarray, camera, K: np.ndarray, cfg: EstimateConfig | None = None) -> EstimateResult:
+def estimate_between_cameras(
+    x1: np.ndarray, x2: np.ndarray, camera, K: np.ndarray, cfg: EstimateConfig | None = None
+) -> EstimateResult:
     """RANSAC on rays from matched fisheye pixels x1 (N, 2) and perspective pixels x2 (N, 2).
 
     Matches whose fisheye pixel has no valid ray are outliers from the start.

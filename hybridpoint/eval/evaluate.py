@@ -35,7 +35,10 @@ class EvalConfig:
     max_fisheye: int = 1000  # fisheye keypoint budget after the shared-region restriction (paper)
     max_perspective: int = 300  # perspective keypoint budget (paper)
     eps: tuple[float, ...] = ()  # correct distances in perspective pixels; () = (3, 5) synthetic, (5, 10) real
-    axis_edges: tuple[float, ...] = (30.0, 60.0)  # per-view groups by the view axis' angle off the fisheye axis (degrees)
+    axis_edges: tuple[float, ...] = (
+        30.0,
+        60.0,
+    )  # per-view groups by the view axis' angle off the fisheye axis (degrees)
     figures: int = 4  # pairs drawn as match figures (evenly spaced over the set, fixed)
     chunk: int = 32  # samples per feature-cache file (and per extraction round)
     limit: int = 0  # evaluate only the first N samples (0 = all)
@@ -61,7 +64,7 @@ def is_real_set(params: np.ndarray) -> bool:
 
 
 def axis_group(K, H, edges) -> str | None:
-    """"view<30", "view 30-60", "view>60": how far off the fisheye axis THIS view looks.
+    """ "view<30", "view 30-60", "view>60": how far off the fisheye axis THIS view looks.
 
     (A set's own ``source/group`` is per fisheye image; datagen labels it by the
     largest angle among the image's views.)
@@ -112,8 +115,13 @@ class FeatureCache:
                     return _split(z["keypoints"], z["scores"], z["descriptors"], counts)
         feats = self._extract(images, fisheye or [False] * len(images))
         buf = io.BytesIO()
-        np.savez(buf, keypoints=np.concatenate([f.keypoints for f in feats]), scores=np.concatenate([f.scores for f in feats]),
-                 descriptors=np.concatenate([f.descriptors for f in feats]), counts=np.array([len(f.keypoints) for f in feats], np.int64))
+        np.savez(
+            buf,
+            keypoints=np.concatenate([f.keypoints for f in feats]),
+            scores=np.concatenate([f.scores for f in feats]),
+            descriptors=np.concatenate([f.descriptors for f in feats]),
+            counts=np.array([len(f.keypoints) for f in feats], np.int64),
+        )
         with atomic_path(p) as tmp:
             tmp.write_bytes(buf.getvalue())
         return feats
@@ -193,7 +201,9 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
                 f1 = feats[pos]
                 views = feats[pos + 1 : pos + 1 + len(s["perspective/image"])]
                 pos += 1 + len(views)
-                rows.extend(_score_sample(s, f1, views, m, eps, cfg, fig_samples, fig_rows, camera_from_json, draw_matches))
+                rows.extend(
+                    _score_sample(s, f1, views, m, eps, cfg, fig_samples, fig_rows, camera_from_json, draw_matches)
+                )
             bar.update(len(samples))
     bar.close()
     ss.close()
@@ -201,8 +211,13 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
     labels = [m.name for m in methods]
     results = {
         "config": {
-            **to_dict(cfg), "eps": list(eps), "set": str(set_dir), "set_index_sha256": set_digest, "set_kind": "real" if real else "synthetic",
-            "samples": n, "method_details": {m.name: m.describe() for m in methods},
+            **to_dict(cfg),
+            "eps": list(eps),
+            "set": str(set_dir),
+            "set_index_sha256": set_digest,
+            "set_kind": "real" if real else "synthetic",
+            "samples": n,
+            "method_details": {m.name: m.describe() for m in methods},
             "fisheye_size": [int(first["fisheye/image"].shape[1]), int(first["fisheye/image"].shape[0])],
             "perspective_size": [int(first["perspective/image"].shape[2]), int(first["perspective/image"].shape[1])],
         },
@@ -227,8 +242,18 @@ def _score_sample(s, f1, views, method, eps, cfg, fig_samples, fig_rows, camera_
         h, w = s["perspective/image"].shape[1:3]
         to_p, to_f = view_mapping(camera, K, H, (w, h))
         values, kept, matches, err = metrics.pair_metrics(
-            f1.keypoints, f1.scores, f1.descriptors, f2.keypoints, f2.scores, f2.descriptors,
-            to_p, to_f, eps, method.binary, cfg.max_fisheye, cfg.max_perspective,
+            f1.keypoints,
+            f1.scores,
+            f1.descriptors,
+            f2.keypoints,
+            f2.scores,
+            f2.descriptors,
+            to_p,
+            to_f,
+            eps,
+            method.binary,
+            cfg.max_fisheye,
+            cfg.max_perspective,
         )
         groups = [g for g in (s.get("source/group"), axis_group(K, H, cfg.axis_edges)) if g]
         pid = f"{sid}#{k}"
@@ -239,7 +264,9 @@ def _score_sample(s, f1, views, method, eps, cfg, fig_samples, fig_rows, camera_
             kp1 = f1.keypoints[kept.idx1[matches[:, 0]]] if len(matches) else np.zeros((0, 2))
             kp2 = f2.keypoints[kept.idx2[matches[:, 1]]] if len(matches) else np.zeros((0, 2))
             label = f"{method.name}: {int(ok.sum())}/{len(matches)} correct at eps={e0:g}px   ({pid})"
-            fig_rows.setdefault(f"{int(s['index']):05d}_{pid}", []).append(draw_matches(s["fisheye/image"], s["perspective/image"][k], kp1, kp2, ok, label))
+            fig_rows.setdefault(f"{int(s['index']):05d}_{pid}", []).append(
+                draw_matches(s["fisheye/image"], s["perspective/image"][k], kp1, kp2, ok, label)
+            )
     return out
 
 

@@ -16,7 +16,14 @@ def _rgb(image: np.ndarray) -> np.ndarray:
     return np.repeat(image[..., None], 3, axis=2) if image.ndim == 2 else image.copy()
 
 
-def draw_matches(img1: np.ndarray, img2: np.ndarray, kp1: np.ndarray, kp2: np.ndarray, correct: np.ndarray | None = None, label: str = "") -> np.ndarray:
+def draw_matches(
+    img1: np.ndarray,
+    img2: np.ndarray,
+    kp1: np.ndarray,
+    kp2: np.ndarray,
+    correct: np.ndarray | None = None,
+    label: str = "",
+) -> np.ndarray:
     """One row: img1 (fisheye) left, img2 (perspective) right, a line per match.
 
     Args:

@@ -71,6 +71,7 @@ def mutual_nearest_from_distances(dist: np.ndarray) -> np.ndarray:
 
 # -- hybrid-match: one user pair --------------------------------------------------------------
 
+
 @dataclass
 class MatchConfig:
     method: str = "ours"  # ours (needs checkpoint), sift, orb, akaze, brisk, lg-*, or LABEL=CHECKPOINT
@@ -97,7 +98,7 @@ def parse_K(text: str) -> np.ndarray:
         except (TypeError, ValueError):
             K = np.zeros(0)
         if K.shape != (3, 3):
-            raise InputError(f"{p}: expected a 3x3 K, {{\"K\": 3x3}} or a pinhole camera JSON")
+            raise InputError(f'{p}: expected a 3x3 K, {{"K": 3x3}} or a pinhole camera JSON')
     else:
         try:
             fx, fy, cx, cy = (float(v) for v in text.split(","))
@@ -109,8 +110,15 @@ def parse_K(text: str) -> np.ndarray:
     return K
 
 
-def match_images(fisheye: str | Path, perspective: str | Path, camera_path: str | Path, out_dir: str | Path,
-                 cfg: MatchConfig, K: np.ndarray | None = None, timings: dict | None = None) -> dict:
+def match_images(
+    fisheye: str | Path,
+    perspective: str | Path,
+    camera_path: str | Path,
+    out_dir: str | Path,
+    cfg: MatchConfig,
+    K: np.ndarray | None = None,
+    timings: dict | None = None,
+) -> dict:
     """Detect, describe and match one fisheye/perspective pair; write matches.json and matches.png.
 
     Keypoints: the top ``max_fisheye`` / ``max_perspective`` by score (no shared region
@@ -140,7 +148,9 @@ def match_images(fisheye: str | Path, perspective: str | Path, camera_path: str 
     img1 = read_image(fisheye, grayscale=True)
     img2 = read_image(perspective, grayscale=True)
     if img1.shape != (camera.height, camera.width):
-        raise InputError(f"{fisheye}: image is {img1.shape[1]}x{img1.shape[0]}, the camera {camera_path} is {camera.width}x{camera.height}")
+        raise InputError(
+            f"{fisheye}: image is {img1.shape[1]}x{img1.shape[0]}, the camera {camera_path} is {camera.width}x{camera.height}"
+        )
     clock.lap("read")
     method = build_method(specs[0])
     clock.lap("load")
@@ -160,8 +170,12 @@ def match_images(fisheye: str | Path, perspective: str | Path, camera_path: str 
         m, dist = np.zeros((0, 2), dtype=np.int64), np.zeros(0)
     x1, x2 = kp1[m[:, 0]].astype(np.float64), kp2[m[:, 1]].astype(np.float64)
     result = {
-        "fisheye": str(fisheye), "perspective": str(perspective), "camera": camera.to_dict(), "method": method.describe(),
-        "keypoints": [int(n1), int(n2)], "num_matches": int(len(m)),
+        "fisheye": str(fisheye),
+        "perspective": str(perspective),
+        "camera": camera.to_dict(),
+        "method": method.describe(),
+        "keypoints": [int(n1), int(n2)],
+        "num_matches": int(len(m)),
         "matches": np.column_stack([x1, x2, dist]).tolist() if len(m) else [],
         "matches_columns": ["x1", "y1", "x2", "y2", "descriptor_distance"],
     }

@@ -19,8 +19,8 @@ thing for every score. The exact definitions are in docs/evaluation.md.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -139,8 +139,18 @@ def matching_score(num_correct: int, n1: int, n2: int) -> float:
 
 
 def pair_metrics(
-    kp1, s1, d1, kp2, s2, d2, to_perspective: Mapping, to_fisheye: Mapping, eps: tuple[float, ...],
-    binary: bool, max1: int = 1000, max2: int = 300,
+    kp1,
+    s1,
+    d1,
+    kp2,
+    s2,
+    d2,
+    to_perspective: Mapping,
+    to_fisheye: Mapping,
+    eps: tuple[float, ...],
+    binary: bool,
+    max1: int = 1000,
+    max2: int = 300,
 ) -> tuple[dict, PairKeypoints, np.ndarray, np.ndarray]:
     """All metrics of one view pair.
 

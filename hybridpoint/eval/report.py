@@ -12,7 +12,13 @@ def _fmt(v, digits: int = 3) -> str:
 def paper_table(methods: dict, group: str, eps) -> list[str]:
     """Rows: method | MMS at both eps | average number of matches | repeatability at both eps."""
     e = [format_eps(x) for x in eps]
-    head = "| Method | " + " | ".join(f"MMS eps={x}" for x in e) + " | Avg. matches | " + " | ".join(f"Rep. eps={x}" for x in e) + " |"
+    head = (
+        "| Method | "
+        + " | ".join(f"MMS eps={x}" for x in e)
+        + " | Avg. matches | "
+        + " | ".join(f"Rep. eps={x}" for x in e)
+        + " |"
+    )
     lines = [head, "|" + " --- |" * (2 * len(e) + 2)]
     for name, groups in methods.items():
         g = groups.get(group)
@@ -45,8 +51,14 @@ def render_report(results: dict) -> str:
         "# Evaluation report",
         "",
         f"Set: `{cfg['set']}` ({cfg['set_kind']}, {cfg['samples']} fisheye images, index sha256 `{cfg['set_index_sha256'][:16]}`).",
-        *([f"Images as stored in the set: fisheye {cfg['fisheye_size'][0]}x{cfg['fisheye_size'][1]}, perspective "
-           f"{cfg['perspective_size'][0]}x{cfg['perspective_size'][1]} (width x height)."] if cfg.get("fisheye_size") else []),
+        *(
+            [
+                f"Images as stored in the set: fisheye {cfg['fisheye_size'][0]}x{cfg['fisheye_size'][1]}, perspective "
+                f"{cfg['perspective_size'][0]}x{cfg['perspective_size'][1]} (width x height)."
+            ]
+            if cfg.get("fisheye_size")
+            else []
+        ),
         f"Keypoint budget: top {cfg['max_fisheye']} fisheye / {cfg['max_perspective']} perspective keypoints in the shared region; "
         f"mutual nearest-neighbour matching; eps in perspective pixels: {', '.join(format_eps(x) for x in eps)}. "
         "Definitions: docs/evaluation.md.",
@@ -58,6 +70,10 @@ def render_report(results: dict) -> str:
         *precision_table(methods, "all", eps),
     ]
     for g in groups:
-        title = f"Views whose axis lies {g[4:].strip()} degrees off the fisheye axis" if g.startswith("view") else f"Set group `{g}` (source/group)"
+        title = (
+            f"Views whose axis lies {g[4:].strip()} degrees off the fisheye axis"
+            if g.startswith("view")
+            else f"Set group `{g}` (source/group)"
+        )
         out += ["", f"## {title}", "", *paper_table(methods, g, eps), "", *precision_table(methods, g, eps)]
     return "\n".join(out) + "\n"

@@ -120,8 +120,16 @@ class CameraModel(abc.ABC):
 
     # -- public API -------------------------------------------------------------
     def __post_init__(self):
-        _require(isinstance(self.width, int) and self.width > 0, self.model, f"width must be a positive integer, got {self.width!r}")
-        _require(isinstance(self.height, int) and self.height > 0, self.model, f"height must be a positive integer, got {self.height!r}")
+        _require(
+            isinstance(self.width, int) and self.width > 0,
+            self.model,
+            f"width must be a positive integer, got {self.width!r}",
+        )
+        _require(
+            isinstance(self.height, int) and self.height > 0,
+            self.model,
+            f"height must be a positive integer, got {self.height!r}",
+        )
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             vals = v if isinstance(v, tuple) else (v,)
@@ -166,7 +174,7 @@ class CameraModel(abc.ABC):
         cam = self if width is None and height is None else self.resized(width or self.width, height or self.height)
         return cam.unproject(cam.pixel_grid())[1]
 
-    def resized(self, width: int, height: int) -> "CameraModel":
+    def resized(self, width: int, height: int) -> CameraModel:
         """The camera of this image resized to (width, height).
 
         A pixel coordinate x maps to (x + 0.5) * s - 0.5 with s = width / W (and
@@ -204,7 +212,7 @@ class CameraModel(abc.ABC):
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CameraModel":
+    def from_dict(cls, d: dict) -> CameraModel:
         d = dict(d)
         model = d.pop("model", cls.model)
         if cls is CameraModel:
@@ -213,22 +221,36 @@ class CameraModel(abc.ABC):
         names = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - set(names))
         _require(not unknown, cls.model, f"unknown keys {unknown} (known: {sorted(names)})")
-        missing = sorted(n for n, f in names.items() if n not in d and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+        missing = sorted(
+            n
+            for n, f in names.items()
+            if n not in d and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        )
         _require(not missing, cls.model, f"missing keys {missing}")
         kw = {}
         for n, v in d.items():
             ftype = str(names[n].type)
             if n in ("width", "height"):
-                _require(isinstance(v, int) and not isinstance(v, bool), cls.model, f"{n} must be an integer, got {v!r}")
+                _require(
+                    isinstance(v, int) and not isinstance(v, bool), cls.model, f"{n} must be an integer, got {v!r}"
+                )
                 kw[n] = v
             elif "tuple" in ftype:
-                ok = isinstance(v, list) and len(v) > 0 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+                ok = (
+                    isinstance(v, list)
+                    and len(v) > 0
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+                )
                 _require(ok, cls.model, f"{n} must be a non-empty list of numbers, got {v!r}")
                 kw[n] = tuple(float(x) for x in v)
             elif v is None and "None" in ftype:
                 kw[n] = None
             else:
-                _require(isinstance(v, (int, float)) and not isinstance(v, bool), cls.model, f"{n} must be a number, got {v!r}")
+                _require(
+                    isinstance(v, (int, float)) and not isinstance(v, bool),
+                    cls.model,
+                    f"{n} must be a number, got {v!r}",
+                )
                 kw[n] = float(v)
         return cls(**kw)
 
@@ -240,7 +262,11 @@ def _check_fov(model: str, fov_deg: float, limit: float, strict: bool = False) -
 
 
 def _check_focal(model: str, *focals: float, names: str = "fx, fy") -> None:
-    _require(all(f > 0 for f in focals), model, f"focal lengths must be positive, got {names} = {', '.join(f'{f:g}' for f in focals)}")
+    _require(
+        all(f > 0 for f in focals),
+        model,
+        f"focal lengths must be positive, got {names} = {', '.join(f'{f:g}' for f in focals)}",
+    )
 
 
 def _fx_resized(cam, sx, sy) -> dict:
@@ -269,9 +295,11 @@ class Pinhole(CameraModel):
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
 
     @classmethod
-    def from_K(cls, K, width: int, height: int) -> "Pinhole":
+    def from_K(cls, K, width: int, height: int) -> Pinhole:
         K = np.asarray(K, dtype=np.float64)
-        return cls(width=width, height=height, fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]))
+        return cls(
+            width=width, height=height, fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2])
+        )
 
     def _project(self, rays):
         z = rays[..., 2]
@@ -446,9 +474,11 @@ class KannalaBrandt(_RadialFisheye):
         d = _kb_deriv(grid, self.k)
         if np.any(d <= 0):
             bad = math.degrees(grid[np.nonzero(d <= 0)[0][0]])
-            raise CameraError(f"{self.model} camera: theta_d(theta) is not monotonic over [0, fov_deg/2] "
-                              f"(it stops increasing at {bad:.2f} degrees, fov_deg/2 = {self.fov_deg / 2:g}); "
-                              f"reduce fov_deg or fix k1..k4")
+            raise CameraError(
+                f"{self.model} camera: theta_d(theta) is not monotonic over [0, fov_deg/2] "
+                f"(it stops increasing at {bad:.2f} degrees, fov_deg/2 = {self.fov_deg / 2:g}); "
+                f"reduce fov_deg or fix k1..k4"
+            )
 
     def _r(self, theta):
         return _kb_poly(theta, self.k)
@@ -475,6 +505,7 @@ class KannalaBrandt(_RadialFisheye):
 
 
 # -- unified / MEI ----------------------------------------------------------------
+
 
 def _mei_rho(theta, xi):
     """Undistorted normalised radius of a ray at angle theta: sin / (cos + xi)."""
@@ -556,8 +587,10 @@ class Mei(CameraModel):
         limit = self._limit_deg(self._params())
         if self.fov_deg is not None:
             if rho_mono < rho_dom and self.fov_deg > limit:
-                raise CameraError(f"{self.model} camera: the radial distortion (k1={self.k1:g}, k2={self.k2:g}) is not "
-                                  f"invertible up to fov_deg/2 = {self.fov_deg / 2:g} degrees (only up to {limit / 2:.4g})")
+                raise CameraError(
+                    f"{self.model} camera: the radial distortion (k1={self.k1:g}, k2={self.k2:g}) is not "
+                    f"invertible up to fov_deg/2 = {self.fov_deg / 2:g} degrees (only up to {limit / 2:.4g})"
+                )
             _check_fov(self.model, self.fov_deg, limit, strict=open_bound)
         theta_lim = math.radians(limit) / 2 if self.fov_deg is None else math.radians(self.fov_deg) / 2
         rho_lim = min(rho_dom, rho_mono)
@@ -571,8 +604,10 @@ class Mei(CameraModel):
         mx2, my2, mxy = mx * mx, my * my, mx * my
         rho2 = mx2 + my2
         rad = self.k1 * rho2 + self.k2 * rho2 * rho2
-        return (mx * rad + 2 * self.p1 * mxy + self.p2 * (rho2 + 2 * mx2),
-                my * rad + 2 * self.p2 * mxy + self.p1 * (rho2 + 2 * my2))
+        return (
+            mx * rad + 2 * self.p1 * mxy + self.p2 * (rho2 + 2 * mx2),
+            my * rad + 2 * self.p2 * mxy + self.p1 * (rho2 + 2 * my2),
+        )
 
     def _project(self, rays):
         x, y, z = rays[..., 0], rays[..., 1], rays[..., 2]
@@ -599,7 +634,7 @@ class Mei(CameraModel):
         scale = np.where(scale > 0.1, scale, 1.0)
         mx, my = mdx / scale, mdy / scale
         r = min(self._rho_lim, 1e6)
-        bound = 1.1 * r * (1 + abs(k1) * r * r + abs(k2) * r ** 4) + 4 * (abs(p1) + abs(p2)) * r * r + 1e-9
+        bound = 1.1 * r * (1 + abs(k1) * r * r + abs(k2) * r**4) + 4 * (abs(p1) + abs(p2)) * r * r + 1e-9
         idx = np.nonzero(rho2 <= bound * bound)[0]
         ok = np.zeros(mdx.shape, dtype=bool)
         x, y, tx, ty = mx[idx], my[idx], mdx[idx], mdy[idx]
@@ -635,11 +670,22 @@ class Mei(CameraModel):
         return rays, ok
 
     def _resized_params(self, sx, sy):
-        return dict(xi=self.xi, k1=self.k1, k2=self.k2, p1=self.p1, p2=self.p2, gamma1=self.gamma1 * sx,
-                    gamma2=self.gamma2 * sy, u0=(self.u0 + 0.5) * sx - 0.5, v0=(self.v0 + 0.5) * sy - 0.5, fov_deg=self.fov_deg)
+        return dict(
+            xi=self.xi,
+            k1=self.k1,
+            k2=self.k2,
+            p1=self.p1,
+            p2=self.p2,
+            gamma1=self.gamma1 * sx,
+            gamma2=self.gamma2 * sy,
+            u0=(self.u0 + 0.5) * sx - 0.5,
+            v0=(self.v0 + 0.5) * sy - 0.5,
+            fov_deg=self.fov_deg,
+        )
 
 
 # -- double sphere ---------------------------------------------------------------
+
 
 def _ds_w2(xi, alpha):
     w1 = alpha / (1 - alpha) if alpha <= 0.5 else (1 - alpha) / alpha
@@ -750,11 +796,17 @@ class OCam(CameraModel):
 
     def _validate(self):
         _require(len(self.pol) >= 1 and len(self.invpol) >= 1, self.model, "pol and invpol must be non-empty")
-        _require(self.pol[0] < 0, self.model, f"pol[0] must be negative (OCamCalib's z points away from the scene), got {self.pol[0]:g}")
+        _require(
+            self.pol[0] < 0,
+            self.model,
+            f"pol[0] must be negative (OCamCalib's z points away from the scene), got {self.pol[0]:g}",
+        )
         det = self.c - self.d * self.e
         _require(abs(det) > 1e-9, self.model, f"the affine matrix [c d; e 1] is singular (c - d e = {det:g})")
         # farthest image corner in the affine-corrected plane
-        corners = np.array([[-0.5, -0.5], [-0.5, self.width - 0.5], [self.height - 0.5, -0.5], [self.height - 0.5, self.width - 0.5]])
+        corners = np.array(
+            [[-0.5, -0.5], [-0.5, self.width - 0.5], [self.height - 0.5, -0.5], [self.height - 0.5, self.width - 0.5]]
+        )
         p = self._to_plane(corners[:, 0], corners[:, 1])
         rho_corner = float(np.max(np.hypot(*p)))
         rho = np.linspace(0.0, rho_corner, 8193)
@@ -802,12 +854,21 @@ class OCam(CameraModel):
         # rows scale by sy, columns by sx: diag(sy, sx) [c d; e 1] = [c' d'; e' 1] * sx
         # with c' = c sy/sx, d' = d sy/sx, e' = e, and the plane point p scales by sx.
         k = sx
-        return dict(pol=tuple(a * k ** (1 - i) for i, a in enumerate(self.pol)), invpol=tuple(a * k for a in self.invpol),
-                    xc=(self.xc + 0.5) * sy - 0.5, yc=(self.yc + 0.5) * sx - 0.5, c=self.c * sy / sx, d=self.d * sy / sx, e=self.e)
+        return dict(
+            pol=tuple(a * k ** (1 - i) for i, a in enumerate(self.pol)),
+            invpol=tuple(a * k for a in self.invpol),
+            xc=(self.xc + 0.5) * sy - 0.5,
+            yc=(self.yc + 0.5) * sx - 0.5,
+            c=self.c * sy / sx,
+            d=self.d * sy / sx,
+            e=self.e,
+        )
 
 
-MODELS: dict[str, type[CameraModel]] = {c.model: c for c in (Pinhole, Equidistant, Equisolid, Stereographic, Orthographic,
-                                                              KannalaBrandt, Mei, DoubleSphere, OCam)}
+MODELS: dict[str, type[CameraModel]] = {
+    c.model: c
+    for c in (Pinhole, Equidistant, Equisolid, Stereographic, Orthographic, KannalaBrandt, Mei, DoubleSphere, OCam)
+}
 
 
 def register(cls: type[CameraModel]) -> type[CameraModel]:
@@ -839,6 +900,7 @@ def save_camera(camera: CameraModel, path: str | Path) -> None:
 
 
 # -- helpers for generators --------------------------------------------------------
+
 
 def fov_limit_deg(model: str, **params) -> float:
     """Widest full FOV (degrees) that ``model`` supports with these parameters.
@@ -895,7 +957,7 @@ def fisheye_like(model: str, size, fov_deg: float, **params) -> CameraModel:
         return Pinhole(width=w, height=h, fx=f, fy=f, cx=cx, cy=cy, **p)
     if cls is Mei:
         rho = float(_mei_rho(half, p["xi"]))
-        rho_d = rho * (1 + p["k1"] * rho ** 2 + p["k2"] * rho ** 4)
+        rho_d = rho * (1 + p["k1"] * rho**2 + p["k2"] * rho**4)
         g = radius / rho_d
         return Mei(width=w, height=h, gamma1=g, gamma2=g, u0=cx, v0=cy, fov_deg=float(fov_deg), **p)
     if cls is DoubleSphere:
@@ -952,14 +1014,18 @@ def read_ocam_calib(path: str | Path, width: int | None = None, height: int | No
             if all(k.lower() in h.lower() for k in keys):
                 return h, _numbers(path, h, sections[h])
         if required:
-            raise CameraError(f"{path}: no '#... {' '.join(keys)} ...' section (is this an OCamCalib calib_results.txt?)")
+            raise CameraError(
+                f"{path}: no '#... {' '.join(keys)} ...' section (is this an OCamCalib calib_results.txt?)"
+            )
         return None, None
 
     def poly(keys):
         h, v = find(*keys)
         n = int(v[0]) if v and v[0] == int(v[0]) else -1
         if n < 1 or len(v) != n + 1:
-            raise CameraError(f"{path}: section '#{h}' must hold its length and then that many coefficients, got {len(v)} numbers")
+            raise CameraError(
+                f"{path}: section '#{h}' must hold its length and then that many coefficients, got {len(v)} numbers"
+            )
         return tuple(v[1:])
 
     pol, invpol = poly(("direct", "mapping")), poly(("inverse", "mapping"))
@@ -975,12 +1041,24 @@ def read_ocam_calib(path: str | Path, width: int | None = None, height: int | No
             raise CameraError(f"{path}: section '#{h}' must hold 2 positive integers (height, width), got {sz}")
         fh, fw = int(sz[0]), int(sz[1])
         if (width is not None and width != fw) or (height is not None and height != fh):
-            raise CameraError(f"{path}: the file's image size is {fw}x{fh}, not {width}x{height} (use camera.resized for another size)")
+            raise CameraError(
+                f"{path}: the file's image size is {fw}x{fh}, not {width}x{height} (use camera.resized for another size)"
+            )
         width, height = fw, fh
     if width is None or height is None:
         raise CameraError(f"{path}: no image size section; pass width and height")
     try:
-        return OCam(width=int(width), height=int(height), pol=pol, invpol=invpol, xc=centre[0], yc=centre[1], c=aff[0], d=aff[1], e=aff[2])
+        return OCam(
+            width=int(width),
+            height=int(height),
+            pol=pol,
+            invpol=invpol,
+            xc=centre[0],
+            yc=centre[1],
+            c=aff[0],
+            d=aff[1],
+            e=aff[2],
+        )
     except CameraError as e:
         raise CameraError(f"{path}: {e}") from None
 
@@ -1032,7 +1110,13 @@ def read_kitti360_yaml(path: str | Path) -> Mei:
         raise CameraError(f"{path}: model_type is {y['model_type']!r}, only MEI is supported")
 
     def get(section, key):
-        v = y.get(key) if section is None else (y.get(section) or {}).get(key) if isinstance(y.get(section, {}), dict) else None
+        v = (
+            y.get(key)
+            if section is None
+            else (y.get(section) or {}).get(key)
+            if isinstance(y.get(section, {}), dict)
+            else None
+        )
         if not isinstance(v, float):
             where = key if section is None else f"{section}.{key}"
             raise CameraError(f"{path}: missing or non-numeric {where}")
@@ -1070,4 +1154,6 @@ def load_camera(path: str | Path, width: int | None = None, height: int | None =
         return read_kitti360_yaml(path)
     if head.startswith("#"):
         return read_ocam_calib(path, width, height)
-    raise CameraError(f"{path}: not a camera file (expected camera JSON, a %YAML KITTI-360 file or OCamCalib calib_results.txt)")
+    raise CameraError(
+        f"{path}: not a camera file (expected camera JSON, a %YAML KITTI-360 file or OCamCalib calib_results.txt)"
+    )

@@ -69,13 +69,24 @@ class HomographyConfig:
     group_edges_deg: tuple[float, ...] = (30.0, 60.0)  # difficulty groups by the view axis' angle off the fisheye axis
 
     def __post_init__(self):
-        for name in ("rotation_deg", "scale_x", "scale_y", "skew_x", "skew_y", "shear_x", "shear_y", "trans_x", "trans_y", "fov_deg"):
+        for name in (
+            "rotation_deg",
+            "scale_x",
+            "scale_y",
+            "skew_x",
+            "skew_y",
+            "shear_x",
+            "shear_y",
+            "trans_x",
+            "trans_y",
+            "fov_deg",
+        ):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise InputError(f"homography config: {name} must be a range (lo, hi) with lo <= hi, got {(lo, hi)}")
         if min(self.scale_x + self.scale_y) <= 0:
             raise InputError("homography config: scale ranges must be positive")
-        if not (0 < self.fov_deg[0] and self.fov_deg[1] < 180):
+        if not (self.fov_deg[0] > 0 and self.fov_deg[1] < 180):
             raise InputError(f"homography config: fov_deg must lie in (0, 180), got {self.fov_deg}")
         w, h = self.size
         if w < 2 or h < 2:
@@ -89,7 +100,17 @@ class HomographyConfig:
 
     def ranges(self) -> np.ndarray:
         """(9, 2) lo/hi of the parameters in PARAM_NAMES order (a in radians)."""
-        r = [tuple(math.radians(v) for v in self.rotation_deg), self.scale_x, self.scale_y, self.skew_x, self.skew_y, self.shear_x, self.shear_y, self.trans_x, self.trans_y]
+        r = [
+            tuple(math.radians(v) for v in self.rotation_deg),
+            self.scale_x,
+            self.scale_y,
+            self.skew_x,
+            self.skew_y,
+            self.shear_x,
+            self.shear_y,
+            self.trans_x,
+            self.trans_y,
+        ]
         return np.array(r, dtype=np.float64)
 
 
@@ -131,9 +152,13 @@ def compose_homography(params) -> np.ndarray:
     if p.ndim == 1:  # one draw: plain 3x3 products (the rejection sampler's hot path)
         a, sx, sy, kx, ky, hx, hy, tx, ty = p.tolist()
         c, s = math.cos(a), math.sin(a)
-        return (np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]]) @ np.diag([sx, sy, 1.0])
-                @ np.array([[1, kx, 0], [ky, 1, 0], [0, 0, 1.0]]) @ np.array([[1, 0, 0], [0, 1, 0], [hx, hy, 1.0]])
-                @ np.array([[1, 0, tx], [0, 1, ty], [0, 0, 1.0]]))
+        return (
+            np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]])
+            @ np.diag([sx, sy, 1.0])
+            @ np.array([[1, kx, 0], [ky, 1, 0], [0, 0, 1.0]])
+            @ np.array([[1, 0, 0], [0, 1, 0], [hx, hy, 1.0]])
+            @ np.array([[1, 0, tx], [0, 1, ty], [0, 0, 1.0]])
+        )
     a, sx, sy, kx, ky, hx, hy, tx, ty = np.moveaxis(p, -1, 0)
     one, zero = np.ones_like(a), np.zeros_like(a)
 
@@ -292,7 +317,9 @@ def table_valid(x1: np.ndarray, rounded_cells: np.ndarray) -> bool:
     """True if every entry of the table x1 (h, w, 2) float32 has its cell in ``_rounded_cell_mask``."""
     import cv2
 
-    seen = cv2.remap(rounded_cells, x1, None, interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    seen = cv2.remap(
+        rounded_cells, x1, None, interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
     return bool(seen.min() == 255)
 
 
@@ -336,10 +363,14 @@ def _probe_points(size, step: int = 8, interior: int = 9) -> np.ndarray:
     w, h = size
     xs = np.unique(np.r_[np.arange(0, w, step), w - 1]).astype(np.float64)
     ys = np.unique(np.r_[np.arange(0, h, step), h - 1]).astype(np.float64)
-    border = np.concatenate([
-        np.stack([xs, np.zeros_like(xs)], -1), np.stack([xs, np.full_like(xs, h - 1)], -1),
-        np.stack([np.zeros_like(ys), ys], -1), np.stack([np.full_like(ys, w - 1), ys], -1),
-    ])
+    border = np.concatenate(
+        [
+            np.stack([xs, np.zeros_like(xs)], -1),
+            np.stack([xs, np.full_like(xs, h - 1)], -1),
+            np.stack([np.zeros_like(ys), ys], -1),
+            np.stack([np.full_like(ys, w - 1), ys], -1),
+        ]
+    )
     gx, gy = np.meshgrid(np.linspace(0, w - 1, interior), np.linspace(0, h - 1, interior))
     pts = np.concatenate([border, np.stack([gx.ravel(), gy.ravel()], -1)])
     pts.setflags(write=False)
@@ -364,7 +395,7 @@ def _phase_weights(step: int) -> tuple[tuple[float, float, float, float], ...]:
     out = []
     for p in range(step):
         f = p / step
-        w = 0.5 * np.array([-f + 2 * f**2 - f**3, 2 - 5 * f**2 + 3 * f**3, f + 4 * f**2 - 3 * f**3, -f**2 + f**3])
+        w = 0.5 * np.array([-f + 2 * f**2 - f**3, 2 - 5 * f**2 + 3 * f**3, f + 4 * f**2 - 3 * f**3, -(f**2) + f**3])
         out.append(tuple(np.float32(x) for x in w))
     return tuple(out)
 
@@ -448,7 +479,9 @@ def view_valid(camera: CameraModel, K, H, size, margin_px: float = 1.0, points=N
     return taps_valid(x1, ok, support_mask(camera, margin_px))
 
 
-def sample_view(rng: np.random.Generator, camera: CameraModel, cfg: HomographyConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sample_view(
+    rng: np.random.Generator, camera: CameraModel, cfg: HomographyConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Draw (K (3, 3), H (3, 3), params (9,)) whose whole view lies inside the fisheye valid region.
 
     Each try draws the FOV of K and the 9 parameters uniformly from ``cfg``; H is

@@ -19,7 +19,9 @@ def view_grid(size) -> np.ndarray:
     return np.stack([xs, ys], axis=-1)
 
 
-def perspective_maps(camera: CameraModel, K, H, size, margin_px: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def perspective_maps(
+    camera: CameraModel, K, H, size, margin_px: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Remap tables of view (K, H) of size (w, h): (map_x, map_y) (h, w) float32, valid (h, w) bool.
 
     valid: the pixel's ray projects inside the fisheye image and field of view and its
@@ -42,13 +44,17 @@ def remap(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, valid: np.nda
     return out
 
 
-def render_perspective(fisheye_image: np.ndarray, camera: CameraModel, K, H, size, margin_px: float = 0.0) -> np.ndarray:
+def render_perspective(
+    fisheye_image: np.ndarray, camera: CameraModel, K, H, size, margin_px: float = 0.0
+) -> np.ndarray:
     """The perspective view (h, w[, C]) uint8 of the fisheye image under (K, H); 0 where invalid.
 
     ``camera`` must describe ``fisheye_image`` at its own resolution.
     """
     if fisheye_image.shape[:2] != (camera.height, camera.width):
-        raise ValueError(f"fisheye image is {fisheye_image.shape[1]}x{fisheye_image.shape[0]}, camera is {camera.width}x{camera.height}")
+        raise ValueError(
+            f"fisheye image is {fisheye_image.shape[1]}x{fisheye_image.shape[0]}, camera is {camera.width}x{camera.height}"
+        )
     mx, my, valid = perspective_maps(camera, K, H, size, margin_px)
     return remap(fisheye_image, mx, my, valid)
 

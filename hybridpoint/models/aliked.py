@@ -137,7 +137,9 @@ class SDDH(nn.Module):
         super().__init__()
         self.kernel, self.n_pos = kernel, n_pos
         self.offset_conv = nn.Sequential(
-            nn.Conv2d(dim, 2 * n_pos, kernel_size=kernel, bias=True), gate, nn.Conv2d(2 * n_pos, 2 * n_pos, kernel_size=1, bias=True)
+            nn.Conv2d(dim, 2 * n_pos, kernel_size=kernel, bias=True),
+            gate,
+            nn.Conv2d(2 * n_pos, 2 * n_pos, kernel_size=1, bias=True),
         )
         self.sf_conv = nn.Conv2d(dim, dim, kernel_size=1, bias=False)
         self.agg_weights = nn.Parameter(torch.rand(n_pos, dim, dim))
@@ -167,9 +169,13 @@ class SDDH(nn.Module):
                 out.append(fmap.new_zeros((0, c)))
                 continue
             patch = self._patches(fmap[i], kp.long())
-            off = self.offset_conv(patch).clamp(-lim, lim)[:, :, 0, 0].view(n, 2, self.n_pos).permute(0, 2, 1)  # (N, M, 2) x, y
+            off = (
+                self.offset_conv(patch).clamp(-lim, lim)[:, :, 0, 0].view(n, 2, self.n_pos).permute(0, 2, 1)
+            )  # (N, M, 2) x, y
             pos = (kp[:, None] + off) * scale - 1.0
-            feat = F.grid_sample(fmap[i : i + 1], pos.reshape(1, n * self.n_pos, 1, 2), mode="bilinear", align_corners=True)
+            feat = F.grid_sample(
+                fmap[i : i + 1], pos.reshape(1, n * self.n_pos, 1, 2), mode="bilinear", align_corners=True
+            )
             feat = feat.reshape(c, n, self.n_pos, 1).permute(1, 0, 2, 3)  # (N, C, M, 1)
             feat = F.selu(self.sf_conv(feat)).squeeze(-1)  # (N, C, M)
             desc = torch.einsum("ncp,pcd->nd", feat, self.agg_weights)
@@ -195,7 +201,9 @@ class AlikedNet(nn.Module):
         self.conv2 = _conv1x1(c2, dim // 4)
         self.conv3 = _conv1x1(c3, dim // 4)
         self.conv4 = _conv1x1(dim, dim // 4)
-        self.score_head = nn.Sequential(_conv1x1(dim, 8), self.gate, _conv3x3(8, 4), self.gate, _conv3x3(4, 4), self.gate, _conv3x3(4, 1))
+        self.score_head = nn.Sequential(
+            _conv1x1(dim, 8), self.gate, _conv3x3(8, 4), self.gate, _conv3x3(4, 4), self.gate, _conv3x3(4, 1)
+        )
         self.desc_head = SDDH(dim, k, m, self.gate)
 
     @property
@@ -232,7 +240,9 @@ class AlikedNet(nn.Module):
         return self.desc_head(fmap, keypoints)
 
 
-def refine_keypoints(score: torch.Tensor, keypoints: torch.Tensor, radius: int = 2, temperature: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
+def refine_keypoints(
+    score: torch.Tensor, keypoints: torch.Tensor, radius: int = 2, temperature: float = 0.1
+) -> tuple[torch.Tensor, torch.Tensor]:
     """ALIKED's sub-pixel soft-argmax: (H, W) score map, (N, 2) integer (x, y) -> refined (N, 2), scores (N,).
 
     The offset is the softmax(S / T)-weighted mean of the (2r+1)^2 window's offsets
@@ -246,7 +256,9 @@ def refine_keypoints(score: torch.Tensor, keypoints: torch.Tensor, radius: int =
     padded = F.pad(score, (radius, radius, radius, radius))
     xi, yi = keypoints[:, 0].long(), keypoints[:, 1].long()
     r = torch.arange(k, device=score.device)
-    win = padded[yi[:, None, None] + r[None, :, None], xi[:, None, None] + r[None, None, :]].reshape(len(keypoints), -1)  # (N, k*k) rows then cols
+    win = padded[yi[:, None, None] + r[None, :, None], xi[:, None, None] + r[None, None, :]].reshape(
+        len(keypoints), -1
+    )  # (N, k*k) rows then cols
     d = torch.arange(-radius, radius + 1, device=score.device, dtype=score.dtype)
     grid = torch.stack([d.repeat(k), d.repeat_interleave(k)], dim=-1)  # (k*k, 2) (dx, dy)
     wgt = torch.softmax((win - win.max(dim=1, keepdim=True).values.detach()) / temperature, dim=1)

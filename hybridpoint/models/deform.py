@@ -50,7 +50,9 @@ def deform_conv2d(
     ho = (h + 2 * ph - (dh * (kh - 1) + 1)) // sh + 1
     wo = (w + 2 * pw - (dw * (kw - 1) + 1)) // sw + 1
     if offset.shape[-2:] != (ho, wo) or offset.shape[1] % (2 * kk):
-        raise ValueError(f"deform_conv2d: offset of shape {tuple(offset.shape)} does not fit output {ho}x{wo} and a {kh}x{kw} kernel")
+        raise ValueError(
+            f"deform_conv2d: offset of shape {tuple(offset.shape)} does not fit output {ho}x{wo} and a {kh}x{kw} kernel"
+        )
     og = offset.shape[1] // (2 * kk)
     if c % og:
         raise ValueError(f"deform_conv2d: {c} input channels are not divisible into {og} offset groups")

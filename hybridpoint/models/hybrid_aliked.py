@@ -95,7 +95,7 @@ class HybridAliked(nn.Module):
             torch.save(d, tmp)
 
     @classmethod
-    def from_checkpoint(cls, ckpt: dict, path: str | Path, device=None) -> "HybridAliked":
+    def from_checkpoint(cls, ckpt: dict, path: str | Path, device=None) -> HybridAliked:
         try:
             net = AlikedNet(aliked_config(ckpt["model_config"]))
             inf = _inference_config(ckpt.get("inference"))
@@ -105,13 +105,24 @@ class HybridAliked(nn.Module):
         try:
             net.load_state_dict(state, strict=True)
         except RuntimeError as e:
-            raise InputError(f"{path}: weights do not match the model config ({str(e).splitlines()[-1].strip()})") from None
+            raise InputError(
+                f"{path}: weights do not match the model config ({str(e).splitlines()[-1].strip()})"
+            ) from None
         model = cls(net, inf).eval()
         return model.to(device) if device is not None else model
 
     @torch.inference_mode()
-    def extract(self, images, max_keypoints: int | None = 1000, fisheye=False, threshold: float | None = None,
-                nms_radius: int | None = None, valid_masks=None, as_tensors: bool = False, **_ignored) -> list[dict]:
+    def extract(
+        self,
+        images,
+        max_keypoints: int | None = 1000,
+        fisheye=False,
+        threshold: float | None = None,
+        nms_radius: int | None = None,
+        valid_masks=None,
+        as_tensors: bool = False,
+        **_ignored,
+    ) -> list[dict]:
         """Detect and describe keypoints of uint8 (H, W) images (or floats in [0, 1]).
 
         ``fisheye``: one bool for all images or one per image; fisheye images are upsampled by
@@ -123,8 +134,16 @@ class HybridAliked(nn.Module):
         return out[0][0] if not isinstance(images, (list, tuple)) else [r[0] for r in out]
 
     @torch.inference_mode()
-    def extract_thresholds(self, images, thresholds, max_keypoints: int | None = 1000, fisheye=False, nms_radius: int | None = None,
-                           valid_masks=None, as_tensors: bool = False) -> list[list[dict]]:
+    def extract_thresholds(
+        self,
+        images,
+        thresholds,
+        max_keypoints: int | None = 1000,
+        fisheye=False,
+        nms_radius: int | None = None,
+        valid_masks=None,
+        as_tensors: bool = False,
+    ) -> list[list[dict]]:
         """``extract`` at several detection thresholds from one forward pass per image:
         ``out[i][j]`` is image i at ``thresholds[j]`` (exactly what ``extract(threshold=...)`` gives)."""
         single = not isinstance(images, (list, tuple))
@@ -154,7 +173,12 @@ class HybridAliked(nn.Module):
                 if as_tensors:
                     per.append({"keypoints": kp, "scores": sc, "descriptors": desc})
                 else:
-                    per.append({"keypoints": kp.cpu().numpy().astype(np.float32), "scores": sc.cpu().numpy().astype(np.float32),
-                                "descriptors": desc.cpu().numpy().astype(np.float32)})
+                    per.append(
+                        {
+                            "keypoints": kp.cpu().numpy().astype(np.float32),
+                            "scores": sc.cpu().numpy().astype(np.float32),
+                            "descriptors": desc.cpu().numpy().astype(np.float32),
+                        }
+                    )
             out.append(per)
         return out

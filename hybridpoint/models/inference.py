@@ -35,7 +35,9 @@ def shipped_checkpoint() -> Path:
     """The shipped model's checkpoint: ``hybridpoint/weights/hybridpoint-aliked-n16.pt`` (package data)."""
     path = Path(__file__).resolve().parent.parent / "weights" / SHIPPED_NAME
     if not path.is_file():
-        raise InputError(f"{path}: the shipped model is missing from this install (reinstall hybridpoint, or pass a checkpoint)")
+        raise InputError(
+            f"{path}: the shipped model is missing from this install (reinstall hybridpoint, or pass a checkpoint)"
+        )
     return path
 
 
@@ -63,13 +65,19 @@ def read_checkpoint(path: str | Path, trusted: bool = False) -> dict:
         ckpt = torch.load(path, map_location="cpu", weights_only=not trusted)
     except pickle.UnpicklingError as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise InputError(f"{path}: cannot read checkpoint ({first}); if it comes from a trusted source, load with trusted=True") from None
+        raise InputError(
+            f"{path}: cannot read checkpoint ({first}); if it comes from a trusted source, load with trusted=True"
+        ) from None
     except (RuntimeError, EOFError, OSError) as e:
-        raise InputError(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
+        raise InputError(
+            f"{path}: not a readable torch checkpoint ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+        ) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"{path}: not a hybridpoint checkpoint (expected format {CHECKPOINT_FORMAT!r})")
     if ckpt.get("version") != CHECKPOINT_VERSION:
-        raise InputError(f"{path}: checkpoint version {ckpt.get('version')!r} is not supported (expected {CHECKPOINT_VERSION})")
+        raise InputError(
+            f"{path}: checkpoint version {ckpt.get('version')!r} is not supported (expected {CHECKPOINT_VERSION})"
+        )
     for key in ("model_config", "model"):
         if not isinstance(ckpt.get(key), dict):
             raise InputError(f"{path}: checkpoint has no {key!r} dict")
@@ -84,7 +92,7 @@ def _strip_prefixes(state: dict) -> dict:
             changed = False
             for p in _WRAPPER_PREFIXES:
                 if k.startswith(p):
-                    k, changed = k[len(p):], True
+                    k, changed = k[len(p) :], True
         out[k] = v
     return out
 
@@ -147,7 +155,7 @@ class HybridPoint(nn.Module):
 
     # -- checkpoints -----------------------------------------------------------
     @classmethod
-    def load(cls, path: str | Path | None = None, device=None, trusted: bool = False) -> "HybridPoint":
+    def load(cls, path: str | Path | None = None, device=None, trusted: bool = False) -> HybridPoint:
         """Load a checkpoint (a model checkpoint or a full training checkpoint), in eval mode.
 
         ``path`` None: the shipped model (``shipped_checkpoint()``, models/README.md). A
@@ -176,7 +184,9 @@ class HybridPoint(nn.Module):
         try:
             net.load_state_dict(state, strict=True)
         except RuntimeError as e:
-            raise InputError(f"{path}: weights do not match the model config ({str(e).splitlines()[-1].strip()})") from None
+            raise InputError(
+                f"{path}: weights do not match the model config ({str(e).splitlines()[-1].strip()})"
+            ) from None
         model = cls(net).eval()
         return model.to(device) if device is not None else model
 
@@ -229,7 +239,9 @@ class HybridPoint(nn.Module):
             for (hp, wp), idx in groups.items():
                 for s in range(0, len(idx), batch_size):
                     chunk = idx[s : s + batch_size]
-                    self._extract_batch(imgs, masks, chunk, (hp, wp), results, max_keypoints, nms_radius, threshold, border, as_tensors)
+                    self._extract_batch(
+                        imgs, masks, chunk, (hp, wp), results, max_keypoints, nms_radius, threshold, border, as_tensors
+                    )
         finally:
             self.net.train(was_training)
         return results  # type: ignore[return-value]
@@ -273,15 +285,22 @@ class HybridPoint(nn.Module):
         else:
             if isinstance(valid_masks, (np.ndarray, torch.Tensor)) and valid_masks.ndim == 2:
                 valid_masks = [valid_masks]
-            masks = [torch.as_tensor(np.asarray(m) if not isinstance(m, torch.Tensor) else m).to(torch.bool) for m in valid_masks]
+            masks = [
+                torch.as_tensor(np.asarray(m) if not isinstance(m, torch.Tensor) else m).to(torch.bool)
+                for m in valid_masks
+            ]
             if len(masks) != len(imgs):
                 raise InputError(f"valid_masks: {len(masks)} masks for {len(imgs)} images")
             for i, (m, t) in enumerate(zip(masks, imgs)):
                 if tuple(m.shape) != tuple(t.shape[-2:]):
-                    raise InputError(f"valid_masks[{i}]: shape {tuple(m.shape)} differs from the image's {tuple(t.shape[-2:])}")
+                    raise InputError(
+                        f"valid_masks[{i}]: shape {tuple(m.shape)} differs from the image's {tuple(t.shape[-2:])}"
+                    )
         return imgs, masks
 
-    def _extract_batch(self, imgs, masks, chunk, padded, results, max_keypoints, nms_radius, threshold, border, as_tensors):
+    def _extract_batch(
+        self, imgs, masks, chunk, padded, results, max_keypoints, nms_radius, threshold, border, as_tensors
+    ):
         hp, wp = padded
         dev = self.device
         batch, valid, sizes = [], torch.zeros((len(chunk), hp, wp), dtype=torch.bool), []
@@ -323,7 +342,12 @@ def fold_batch_norm(module: nn.Module) -> nn.Module:
         names = list(seq._modules)
         for a, b in zip(names, names[1:]):
             conv, bn = seq._modules[a], seq._modules[b]
-            if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d) and not bn.training and bn.track_running_stats:
+            if (
+                isinstance(conv, nn.Conv2d)
+                and isinstance(bn, nn.BatchNorm2d)
+                and not bn.training
+                and bn.track_running_stats
+            ):
                 seq._modules[a] = fuse_conv_bn_eval(conv, bn)
                 seq._modules[b] = nn.Identity()
     return module

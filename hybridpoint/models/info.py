@@ -44,7 +44,7 @@ def conv_macs(net: nn.Module, size: int | tuple[int, int] = 320) -> dict[str, in
     return macs
 
 
-def model_summary(preset_or_config: "str | ModelConfig | dict" = "paper", size: int = 320) -> dict:
+def model_summary(preset_or_config: str | ModelConfig | dict = "paper", size: int = 320) -> dict:
     """Parameters and FLOPs per ``size x size`` image of a model.
 
     Returns:
@@ -75,7 +75,9 @@ def format_summary(summary: dict) -> str:
     """A few human-readable lines of a ``model_summary``."""
     p, f = summary["parameters"], summary["flops"]
     s = summary["size"]
-    lines = [f"model {summary['preset'] or '(custom)'}: {p['total'] / 1e6:.3f} M parameters, {f['total'] / 1e9:.2f} GFLOPs per {s}x{s} image"]
+    lines = [
+        f"model {summary['preset'] or '(custom)'}: {p['total'] / 1e6:.3f} M parameters, {f['total'] / 1e9:.2f} GFLOPs per {s}x{s} image"
+    ]
     for name, letter in NETWORKS.items():
         lines.append(f"  {letter} {name:<10} {p[name] / 1e6:8.3f} M params  {f[name] / 1e9:8.2f} GFLOPs")
     return "\n".join(lines)

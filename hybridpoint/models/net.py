@@ -52,7 +52,7 @@ def check_images(images) -> None:
         raise InputError(f"images: expected floats in [0, 1], got {images.dtype}")
 
 
-def build_model(preset_or_config: "str | ModelConfig | dict" = "paper") -> HybridPointNet:
+def build_model(preset_or_config: str | ModelConfig | dict = "paper") -> HybridPointNet:
     """A freshly initialised HybridPointNet from a preset name (``paper``, ``small``,
     ``tiny``, ``superpoint``), a ModelConfig, or a config dict."""
     return HybridPointNet(model_config(preset_or_config))

@@ -121,7 +121,12 @@ def select_keypoints(
     for i, (hi, wi) in enumerate(sizes):
         k = keep[i].clone()
         if border > 0:
-            k[:border], k[max(hi - border, 0):], k[:, :border], k[:, max(wi - border, 0):] = False, False, False, False
+            k[:border], k[max(hi - border, 0) :], k[:, :border], k[:, max(wi - border, 0) :] = (
+                False,
+                False,
+                False,
+                False,
+            )
         ys, xs = torch.nonzero(k, as_tuple=True)  # raster order
         s = scores[i, ys, xs]
         order = torch.sort(s, descending=True, stable=True).indices

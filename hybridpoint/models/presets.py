@@ -95,12 +95,17 @@ PRESETS: dict[str, ModelConfig] = {
     "small": ModelConfig(widths=(32, 64, 128, 256), head_width=128, descriptor_dim=128),
     "tiny": ModelConfig(widths=(8, 16, 32, 64), head_width=32, descriptor_dim=64),
     "superpoint": ModelConfig(
-        encoder="vgg", widths=(64, 64, 128, 128), pool_after=(2, 4, 6), head_width=256, descriptor_dim=256, activation="relu"
+        encoder="vgg",
+        widths=(64, 64, 128, 128),
+        pool_after=(2, 4, 6),
+        head_width=256,
+        descriptor_dim=256,
+        activation="relu",
     ),
 }
 
 
-def model_config(preset_or_config: "str | ModelConfig | dict") -> ModelConfig:
+def model_config(preset_or_config: str | ModelConfig | dict) -> ModelConfig:
     """A ModelConfig from a preset name, a ModelConfig, or a dict (e.g. a checkpoint's ``model_config``).
 
     A dict is merged over the ``paper`` defaults, so unknown keys are an InputError;
@@ -118,7 +123,9 @@ def model_config(preset_or_config: "str | ModelConfig | dict") -> ModelConfig:
         base = model_config(d.pop("preset", "paper"))
         # merge() replaces via dataclasses.replace, which reruns __post_init__ validation
         return merge(base, d, "model_config")
-    raise InputError(f"model config: expected a preset name, ModelConfig or dict, got {type(preset_or_config).__name__}")
+    raise InputError(
+        f"model config: expected a preset name, ModelConfig or dict, got {type(preset_or_config).__name__}"
+    )
 
 
 def preset_name(config: ModelConfig) -> str | None:

@@ -47,13 +47,21 @@ def reference_c2e(faces: dict, h: int, w: int) -> np.ndarray:
     ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
     out = np.zeros((h, w, 3), np.float32)
     sel = {
-        "F": (az >= ax) & (az >= ay) & (z > 0), "B": (az >= ax) & (az >= ay) & (z <= 0),
-        "R": (ax > az) & (ax >= ay) & (x > 0), "L": (ax > az) & (ax >= ay) & (x <= 0),
+        "F": (az >= ax) & (az >= ay) & (z > 0),
+        "B": (az >= ax) & (az >= ay) & (z <= 0),
+        "R": (ax > az) & (ax >= ay) & (x > 0),
+        "L": (ax > az) & (ax >= ay) & (x <= 0),
     }
     sel["U"] = ~(sel["F"] | sel["B"] | sel["R"] | sel["L"]) & (y < 0)
     sel["D"] = ~(sel["F"] | sel["B"] | sel["R"] | sel["L"]) & (y >= 0)
-    uv = {"F": (x / az, y / az), "B": (-x / az, y / az), "R": (-z / ax, y / ax), "L": (z / ax, y / ax),
-          "U": (x / ay, z / ay), "D": (x / ay, -z / ay)}
+    uv = {
+        "F": (x / az, y / az),
+        "B": (-x / az, y / az),
+        "R": (-z / ax, y / ax),
+        "L": (z / ax, y / ax),
+        "U": (x / ay, z / ay),
+        "D": (x / ay, -z / ay),
+    }
     for f, m in sel.items():
         u, v = uv[f]
         n = faces[f].shape[0]
@@ -124,7 +132,9 @@ def test_demo_data_is_complete(repo_dir):
     assert sorted(loc.name for loc in locs) == sorted(manifest["cubemaps"]) and len(locs) >= 4
     for loc in locs:
         for f, path in zip("FRBLUD", loc.files):
-            assert hashlib.sha256(Path(path).read_bytes()).hexdigest() == manifest["cubemaps"][loc.name]["png_sha256"][f]
+            assert (
+                hashlib.sha256(Path(path).read_bytes()).hexdigest() == manifest["cubemaps"][loc.name]["png_sha256"][f]
+            )
 
 
 def test_rotation_convention():
@@ -176,7 +186,10 @@ def test_equirect_direction_panorama_reproduces_rays():
 def _real_faces(shared: Path, name: str, n: int) -> dict:
     from hybridpoint.io import read_image
 
-    return {f: cv2.resize(read_image(shared / f"data/cubemaps/{name}/{f}.png"), (n, n), interpolation=cv2.INTER_AREA) for f in "FRBLUD"}
+    return {
+        f: cv2.resize(read_image(shared / f"data/cubemaps/{name}/{f}.png"), (n, n), interpolation=cv2.INTER_AREA)
+        for f in "FRBLUD"
+    }
 
 
 def test_all_layouts_give_the_same_image(tmp_path, shared_dir):
@@ -216,7 +229,9 @@ def test_all_layouts_give_the_same_image(tmp_path, shared_dir):
     env = cm.load_environment(loc)
     valid = cam.valid_mask()
     diff = np.abs(cm.convert(env, cam, R).astype(float) - ref)[valid].mean()
-    mirrored = np.abs(cm.convert(cm.Environment("equirect", pano[:, ::-1].copy()), cam, R).astype(float) - ref)[valid].mean()
+    mirrored = np.abs(cm.convert(cm.Environment("equirect", pano[:, ::-1].copy()), cam, R).astype(float) - ref)[
+        valid
+    ].mean()
     assert diff < 3.0 and diff < mirrored / 4, (diff, mirrored)
 
 
@@ -231,7 +246,12 @@ def test_py360convert_panorama_matches_cube_path(shared_dir):
     pano = read_image(shared_dir / "data/orientation/nightlights_equirect.png")
     cam = cameras.fisheye_like("pinhole", 96, 80.0)
     look = {"F": (0, 0, 0), "R": (90, 0, 0), "B": (180, 0, 0), "L": (-90, 0, 0), "U": (0, 90, 0), "D": (0, -90, 0)}
-    wrong = {"fliplr": lambda a: a[:, ::-1], "rot90": lambda a: np.rot90(a, 1), "rot180": lambda a: np.rot90(a, 2), "rot270": lambda a: np.rot90(a, 3)}
+    wrong = {
+        "fliplr": lambda a: a[:, ::-1],
+        "rot90": lambda a: np.rot90(a, 1),
+        "rot180": lambda a: np.rot90(a, 2),
+        "rot270": lambda a: np.rot90(a, 3),
+    }
     for f, ypr in look.items():
         R = cm.rotation_from_ypr(*ypr)
         eq = cm.convert(cm.Environment("equirect", pano), cam, R).astype(float)
@@ -243,7 +263,10 @@ def test_py360convert_panorama_matches_cube_path(shared_dir):
     # and a whole fisheye view across the panorama's wraparound column
     fe = cameras.fisheye_like("equidistant", 128, 200.0)
     R = cm.rotation_from_ypr(180, 30, 0)
-    d = np.abs(cm.convert(cm.cube_environment(faces), fe, R).astype(float) - cm.convert(cm.Environment("equirect", pano), fe, R))
+    d = np.abs(
+        cm.convert(cm.cube_environment(faces), fe, R).astype(float)
+        - cm.convert(cm.Environment("equirect", pano), fe, R)
+    )
     assert d[fe.valid_mask()].mean() < 3.0
 
 
@@ -309,7 +332,23 @@ def _folder_bytes(d: Path) -> dict:
 
 def test_cli_writes_valid_folder_and_resumes(cube_dir, tmp_path, capsys):
     out = tmp_path / "fe"
-    args = ["cubemap2fisheye", cube_dir, out, "--layout", "faces", "--model", "equidistant", "--size", "64", "--fov", "190", "--rotations", "2", "--seed", "3"]
+    args = [
+        "cubemap2fisheye",
+        cube_dir,
+        out,
+        "--layout",
+        "faces",
+        "--model",
+        "equidistant",
+        "--size",
+        "64",
+        "--fov",
+        "190",
+        "--rotations",
+        "2",
+        "--seed",
+        "3",
+    ]
     code, err = _cli(args, capsys)
     assert code == 0, err
     cam = cameras.load_camera(out / "camera.json")
@@ -322,7 +361,9 @@ def test_cli_writes_valid_folder_and_resumes(cube_dir, tmp_path, capsys):
         assert img.shape == (64, 64, 3) and img.dtype == np.uint8
         assert np.all(img[~mask] == 0) and img[mask].mean() > 10
         R = np.array(e["rotation"]["R_cube_from_cam"])
-        np.testing.assert_allclose(R, cm.rotation_from_ypr(e["rotation"]["yaw_deg"], e["rotation"]["pitch_deg"], e["rotation"]["roll_deg"]))
+        np.testing.assert_allclose(
+            R, cm.rotation_from_ypr(e["rotation"]["yaw_deg"], e["rotation"]["pitch_deg"], e["rotation"]["roll_deg"])
+        )
         assert e["inputs"]["F"] == f"{e['source']}/F.png"
     first = _folder_bytes(out)
 
@@ -336,7 +377,9 @@ def test_cli_writes_valid_folder_and_resumes(cube_dir, tmp_path, capsys):
     # same bytes with 2 worker processes
     out2 = tmp_path / "fe2"
     assert _cli(args[:2] + [out2] + args[3:] + ["--workers", "2"], capsys)[0] == 0
-    assert _folder_bytes(out2) == {k: v for k, v in first.items() if k != "cubemap2fisheye.json"} | {"cubemap2fisheye.json": (out2 / "cubemap2fisheye.json").read_bytes()}
+    assert _folder_bytes(out2) == {k: v for k, v in first.items() if k != "cubemap2fisheye.json"} | {
+        "cubemap2fisheye.json": (out2 / "cubemap2fisheye.json").read_bytes()
+    }
 
     # other options into the same folder: refused, nothing changed
     code, err = _cli(args[:-1] + ["4"], capsys)
@@ -348,8 +391,25 @@ def test_cli_writes_valid_folder_and_resumes(cube_dir, tmp_path, capsys):
 
 def test_cli_grayscale_and_fixed_orientations(cube_dir, tmp_path, capsys):
     out = tmp_path / "g"
-    code, err = _cli(["cubemap2fisheye", cube_dir / "hall", out, "--layout", "faces", "--size", "48", "--fov", "180", "--grayscale",
-                      "--orientation", "0,0,0", "--orientation", "90,0,0"], capsys)
+    code, err = _cli(
+        [
+            "cubemap2fisheye",
+            cube_dir / "hall",
+            out,
+            "--layout",
+            "faces",
+            "--size",
+            "48",
+            "--fov",
+            "180",
+            "--grayscale",
+            "--orientation",
+            "0,0,0",
+            "--orientation",
+            "90,0,0",
+        ],
+        capsys,
+    )
     assert code == 0, err
     imgs = sorted((out / "images").iterdir())
     assert [p.name for p in imgs] == ["hall_000.png", "hall_001.png"]
@@ -379,9 +439,29 @@ def test_cli_bad_input_exits_2_naming_the_file(problem, cube_dir, tmp_path, caps
     else:
         fov = "181"  # beyond orthographic's limit
     out = tmp_path / "o"
-    code, err = _cli(["cubemap2fisheye", cube_dir, out, "--layout", "faces", "--size", "32", "--fov", fov,
-                      "--model", "orthographic" if problem == "fov" else "equidistant"], capsys)
+    code, err = _cli(
+        [
+            "cubemap2fisheye",
+            cube_dir,
+            out,
+            "--layout",
+            "faces",
+            "--size",
+            "32",
+            "--fov",
+            fov,
+            "--model",
+            "orthographic" if problem == "fov" else "equidistant",
+        ],
+        capsys,
+    )
     assert code == 2 and len(err.strip().splitlines()) == 1, err
-    expected = {"missing": "park/U.png", "sizes": "park/R.png", "square": "park/D.png", "unreadable": "park/B.png", "fov": "--fov"}[problem]
+    expected = {
+        "missing": "park/U.png",
+        "sizes": "park/R.png",
+        "square": "park/D.png",
+        "unreadable": "park/B.png",
+        "fov": "--fov",
+    }[problem]
     assert expected in err, err
     assert not (out / "manifest.jsonl").exists()

@@ -24,7 +24,10 @@ N, W = 54, 96  # face size; screenshot width (16:9)
 
 
 def _faces(shared: Path, name: str) -> dict:
-    return {f: cv2.resize(read_image(shared / f"data/cubemaps/{name}/{f}.png"), (N, N), interpolation=cv2.INTER_AREA) for f in "FRBLUD"}
+    return {
+        f: cv2.resize(read_image(shared / f"data/cubemaps/{name}/{f}.png"), (N, N), interpolation=cv2.INTER_AREA)
+        for f in "FRBLUD"
+    }
 
 
 def _screenshot(face: np.ndarray, rng) -> np.ndarray:
@@ -36,7 +39,12 @@ def _screenshot(face: np.ndarray, rng) -> np.ndarray:
 
 def _captures(faces: dict, psi: float, turned: bool) -> list[tuple[str, np.ndarray, float, float]]:
     """(face, screenshot content, pitch, yaw) of one location; yaw +90 turns left."""
-    caps = [("F", faces["F"], 0.0, psi), ("L", faces["L"], 0.0, psi + 90), ("B", faces["B"], 0.0, psi + 180), ("R", faces["R"], 0.0, psi + 270)]
+    caps = [
+        ("F", faces["F"], 0.0, psi),
+        ("L", faces["L"], 0.0, psi + 90),
+        ("B", faces["B"], 0.0, psi + 180),
+        ("R", faces["R"], 0.0, psi + 270),
+    ]
     if turned:
         caps += [("U", np.rot90(faces["U"], 1), 90.0, psi + 90), ("D", np.rot90(faces["D"], 2), -90.0, psi + 180)]
     else:
@@ -56,22 +64,30 @@ def make_g2d_tree(root: Path, locations: list[dict], seed: int = 0) -> dict:
     rows, where = [], {}
     per_loc = []
     for li, loc in enumerate(locations):
-        caps = [c for c in _captures(loc["faces"], loc["psi"], loc.get("turned", False)) if c[0] not in loc.get("drop", ())]
+        caps = [
+            c for c in _captures(loc["faces"], loc["psi"], loc.get("turned", False)) if c[0] not in loc.get("drop", ())
+        ]
         caps += [(f, loc["faces"][f], p, y) for f, p, y in loc.get("extra", ())]
         per_loc.append([(li, *c) for c in caps])
     # F of every location first (it defines the cube frame), the rest interleaved
     order = [c[0] for c in per_loc] + [c for caps in per_loc for c in caps[1:]]
-    rest = order[len(per_loc):]
+    rest = order[len(per_loc) :]
     rng.shuffle(rest)
     order = order[: len(per_loc)] + rest
     for idx, (li, face, img, pitch, yaw) in enumerate(order):
         path = ds / "images" / f"{idx}.jpg"
         bgr = cv2.cvtColor(_screenshot(img, rng), cv2.COLOR_RGB2BGR)
-        cv2.imwrite(str(path), bgr, [cv2.IMWRITE_JPEG_QUALITY, 100, cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444])
+        cv2.imwrite(
+            str(path),
+            bgr,
+            [cv2.IMWRITE_JPEG_QUALITY, 100, cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444],
+        )
         pos = np.array(locations[li]["position"]) + rng.uniform(-1e-3, 1e-3, 3)  # below the tolerance
         noise = rng.uniform(-0.3, 0.3, 3)  # degrees, below the tolerance
         name = f"{idx}.jpg" if idx % 2 else str(idx)  # both spellings of <img>
-        rows.append(f"{name} {pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f} {pitch + noise[0]:.4f} {noise[1]:.4f} {(yaw + noise[2]) % 360:.4f}")
+        rows.append(
+            f"{name} {pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f} {pitch + noise[0]:.4f} {noise[1]:.4f} {(yaw + noise[2]) % 360:.4f}"
+        )
         where.setdefault((li, face), []).append(path.resolve())
     (ds / "6dpose_list.txt").write_text("\n".join(rows) + "\n")
     return where
@@ -90,10 +106,13 @@ def test_gta_rotation_convention():
 
 def test_grouping_identifies_every_face(tmp_path, shared_dir):
     hall, park = _faces(shared_dir, "hall"), _faces(shared_dir, "park")
-    where = make_g2d_tree(tmp_path, [
-        dict(faces=hall, psi=300.0, position=(100.0, 200.0, 30.0), turned=True),
-        dict(faces=park, psi=0.0, position=(100.05, 200.0, 30.0)),  # 5 cm away: another location
-    ])
+    where = make_g2d_tree(
+        tmp_path,
+        [
+            dict(faces=hall, psi=300.0, position=(100.0, 200.0, 30.0), turned=True),
+            dict(faces=park, psi=0.0, position=(100.05, 200.0, 30.0)),  # 5 cm away: another location
+        ],
+    )
     locs = cm.discover_locations(tmp_path / "dataset", "g2d", g2d_cfg=g2d.G2DConfig(position_tol=0.01))
     assert len(locs) == 2
     for li, (loc, faces) in enumerate(zip(locs, (hall, park))):
@@ -118,7 +137,19 @@ def test_cli_g2d_matches_faces_layout(tmp_path, shared_dir, capsys):
     hall = _faces(shared_dir, "hall")
     make_g2d_tree(tmp_path, [dict(faces=hall, psi=45.0, position=(1.0, 2.0, 3.0), turned=True)])
     with pytest.raises(SystemExit) as e:
-        main(["cubemap2fisheye", str(tmp_path / "dataset"), str(tmp_path / "out"), "--layout", "g2d", "--size", "64", "--fov", "200"])
+        main(
+            [
+                "cubemap2fisheye",
+                str(tmp_path / "dataset"),
+                str(tmp_path / "out"),
+                "--layout",
+                "g2d",
+                "--size",
+                "64",
+                "--fov",
+                "200",
+            ]
+        )
     assert e.value.code == 0, capsys.readouterr().err
     import json
 
@@ -145,7 +176,11 @@ def test_bad_locations_are_refused_naming_the_location(case, tmp_path, shared_di
         cm.discover_locations(tmp_path / "dataset", "g2d")
     msg = str(e.value)
     assert "location loc_1 at (" in msg and "6dpose_list.txt" in msg, msg
-    assert {"missing": "face U missing", "duplicate": "face R appears twice", "off_angle": "degrees off every cube face"}[case] in msg
+    assert {
+        "missing": "face U missing",
+        "duplicate": "face R appears twice",
+        "off_angle": "degrees off every cube face",
+    }[case] in msg
 
 
 def test_malformed_pose_list_and_missing_image(tmp_path):

@@ -7,7 +7,6 @@ import math
 
 import cv2
 import numpy as np
-import pytest
 from helpers import datagen_exit
 
 from datagen.inspect import GAP, PALETTE, hybrid_row
@@ -16,14 +15,17 @@ from hybridpoint.geometry.cameras import fisheye_like, save_camera
 from hybridpoint.shards import generate_set
 
 
-
-
 def test_outline_lies_where_the_view_border_maps():
     cam = fisheye_like("equidistant", 200, 185.0)
     K = hg.perspective_K(90.0, (64, 64))
     view = np.full((64, 64), 255, np.uint8)
-    sample = {"fisheye/image": np.zeros((200, 200), np.uint8), "fisheye/camera": cam.to_json(),
-              "perspective/image": view[None], "perspective/K": K[None], "perspective/H": np.eye(3)[None]}
+    sample = {
+        "fisheye/image": np.zeros((200, 200), np.uint8),
+        "fisheye/camera": cam.to_json(),
+        "perspective/image": view[None],
+        "perspective/K": K[None],
+        "perspective/H": np.eye(3)[None],
+    }
     sheet = hybrid_row(sample, n_matches=0)
     assert sheet.shape == (200, 200 + GAP + 200 + GAP, 3)
     # H = I, 90 degrees: the middle of each border is 45 degrees off-axis, at radius
@@ -33,14 +35,18 @@ def test_outline_lies_where_the_view_border_maps():
     c = 99.5
     color = np.array(PALETTE[0])
     for x, y in [(c, c - rad), (c, c + rad), (c - rad, c), (c + rad, c)]:
-        patch = sheet[int(round(y)) - 1:int(round(y)) + 2, int(round(x)) - 1:int(round(x)) + 2].reshape(-1, 3).astype(float)
+        patch = (
+            sheet[int(round(y)) - 1 : int(round(y)) + 2, int(round(x)) - 1 : int(round(x)) + 2]
+            .reshape(-1, 3)
+            .astype(float)
+        )
         best = patch[patch.sum(1).argmax()]
         assert best.sum() > 0.5 * color.sum()
         assert np.argmax(best) == np.argmax(color)  # the view's colour (blue-dominant)
     # nothing drawn at the centre or outside the outline's radius
     assert sheet[100, 100].sum() == 0 and sheet[100, 100 - int(rad * 1.6)].sum() == 0
     # the view tile sits beside the fisheye, framed in the same colour
-    tile = sheet[:, 200 + GAP:200 + GAP + 200]
+    tile = sheet[:, 200 + GAP : 200 + GAP + 200]
     assert np.all(tile[10:-10, 10:-10] == 255)
     assert np.allclose(tile[0, 100], color)
 
@@ -54,7 +60,9 @@ def test_inspect_cli_all_kinds(tmp_path):
     save_camera(cam, fe / "camera.json")
     for i in range(3):
         cv2.imwrite(str(fe / f"im{i}.png"), cv2.GaussianBlur(rng.integers(0, 255, (96, 96), dtype=np.uint8), (5, 5), 2))
-    (fe / "manifest.jsonl").write_text("".join(json.dumps({"image": f"im{i}.png", "source": f"loc{i}"}) + "\n" for i in range(3)))
+    (fe / "manifest.jsonl").write_text(
+        "".join(json.dumps({"image": f"im{i}.png", "source": f"loc{i}"}) + "\n" for i in range(3))
+    )
     assert datagen_exit("sample-perspectives", fe, tmp_path / "h", "--k", 3, "--size", 48) == 0
     assert datagen_exit("inspect", tmp_path / "h", "--out", tmp_path / "h.png", "--n", 2) == 0
     sheet = cv2.imread(str(tmp_path / "h.png"))
@@ -82,8 +90,12 @@ def test_inspect_cli_all_kinds(tmp_path):
 
 
 def shapes_sample(index: int) -> dict:
-    return {"image": np.full((32, 32), 50, np.uint8), "keypoints": np.array([[10.0, 12.0], [25.0, 5.0]], np.float32),
-            "num_keypoints": np.int32(2), "source/id": f"s{index}"}
+    return {
+        "image": np.full((32, 32), 50, np.uint8),
+        "keypoints": np.array([[10.0, 12.0], [25.0, 5.0]], np.float32),
+        "num_keypoints": np.int32(2),
+        "source/id": f"s{index}",
+    }
 
 
 def test_default_sheet_path(tmp_path):

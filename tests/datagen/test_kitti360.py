@@ -42,10 +42,28 @@ projection_parameters:
 """
 # KITTI-360 image_02 / image_03 values (shared/data/calib/kitti360), scaled from 1400 px to FE_SIZE
 CALIB = {
-    "image_02": dict(xi=2.2134047507854890, k1=1.6798235660113681e-02, k2=1.6548773243373522, p1=4.2223943394772046e-04,
-                     p2=4.2462134260997584e-04, g1=1336.3220825849971, g2=1335.7883350012958, u0=716.94323510126321, v0=705.76498308221585),
-    "image_03": dict(xi=2.5535139132482758, k1=4.9370396274089505e-02, k2=4.5068455478645308, p1=1.3477698472982495e-03,
-                     p2=-7.0340482615055284e-04, g1=1485.4388981875156, g2=1484.9477411748708, u0=698.88316784030962, v0=698.14541887723055),
+    "image_02": dict(
+        xi=2.2134047507854890,
+        k1=1.6798235660113681e-02,
+        k2=1.6548773243373522,
+        p1=4.2223943394772046e-04,
+        p2=4.2462134260997584e-04,
+        g1=1336.3220825849971,
+        g2=1335.7883350012958,
+        u0=716.94323510126321,
+        v0=705.76498308221585,
+    ),
+    "image_03": dict(
+        xi=2.5535139132482758,
+        k1=4.9370396274089505e-02,
+        k2=4.5068455478645308,
+        p1=1.3477698472982495e-03,
+        p2=-7.0340482615055284e-04,
+        g1=1485.4388981875156,
+        g2=1484.9477411748708,
+        u0=698.88316784030962,
+        v0=698.14541887723055,
+    ),
 }
 
 
@@ -99,7 +117,11 @@ def _build_tree(root: Path, seqs=SEQS, fe_size=FE_SIZE, missing=MISSING, calib=T
         (root / "data_poses" / seq).mkdir(parents=True)
         (root / "data_poses" / seq / "poses.txt").write_text("\n".join(lines) + "\n")
         # the file's own (rounded) numbers are what the command sees
-        truth[seq] = {"poses": {f: np.array([float(v) for v in l.split()[1:]]) for f, l in zip(poses, lines)}, "stamps": stamps, "n": n}
+        truth[seq] = {
+            "poses": {f: np.array([float(v) for v in l.split()[1:]]) for f, l in zip(poses, lines)},
+            "stamps": stamps,
+            "n": n,
+        }
     if calib:
         (root / "calibration").mkdir()
         for cam in ("image_02", "image_03"):
@@ -155,7 +177,7 @@ def ref_split(selected: dict, block: int, fraction: float) -> set:
         frames = selected[seq]
         for start in range(0, len(frames), block):
             if math.floor((g + 1) * fraction + 1e-9) > math.floor(g * fraction + 1e-9):
-                held |= {(seq, f) for f in frames[start:start + block]}
+                held |= {(seq, f) for f in frames[start : start + block]}
             g += 1
     return held
 
@@ -200,7 +222,9 @@ def test_distance_sampling_split_and_test_match_brute_force(tree, tmp_path):
     assert any(len(v) > 10 for v in selected.values()) and held
     for cam, k in (("image_02", 5), ("image_03", 4)):
         train = {(m["sequence"], m["frame"]) for m in _manifest(out / cam / "train")}
-        want_train = {(s, f) for s, fs in selected.items() for f in fs if (s, f) not in held and _has_image(root, s, cam, f)}
+        want_train = {
+            (s, f) for s, fs in selected.items() for f in fs if (s, f) not in held and _has_image(root, s, cam, f)
+        }
         assert train == want_train
         pool = sorted((s, f) for s, f in held if _has_image(root, s, cam, f))
         pick = ref_fps([_feature(truth[s]["poses"][f], 10.0) for s, f in pool], k)
@@ -209,7 +233,7 @@ def test_distance_sampling_split_and_test_match_brute_force(tree, tmp_path):
         # the farthest-point property: every held-out image is within the chosen set's spacing
         feats = np.array([_feature(truth[s]["poses"][f], 10.0) for s, f in pool])
         sel = feats[pick]
-        spacing = min(np.linalg.norm(a - b) for i, a in enumerate(sel) for b in sel[i + 1:])
+        spacing = min(np.linalg.norm(a - b) for i, a in enumerate(sel) for b in sel[i + 1 :])
         cover = max(min(np.linalg.norm(p - q) for q in sel) for p in feats)
         assert cover <= spacing + 1e-9
     # the missing image: reported, and the other camera's image of that frame kept
@@ -217,7 +241,10 @@ def test_distance_sampling_split_and_test_match_brute_force(tree, tmp_path):
     assert f in selected[seq]
     entry = [e for e in report["skipped"] if e["camera"] == cam and e["sequence"] == seq and "missing" in e["reason"]]
     assert entry and f in entry[0]["frames"]
-    assert any(m["frame"] == f and m["sequence"] == seq for m in _manifest(out / "image_02" / "train") + _manifest(out / "image_02" / "test"))
+    assert any(
+        m["frame"] == f and m["sequence"] == seq
+        for m in _manifest(out / "image_02" / "train") + _manifest(out / "image_02" / "test")
+    )
     # frames with images but no pose are reported as skipped
     nopose = {e["sequence"]: e["count"] for e in report["skipped"] if e["reason"].startswith("no pose")}
     assert nopose["2013_05_28_drive_0000_sync"] == 5 + 15 and nopose["2013_05_28_drive_0002_sync"] == 20
@@ -245,7 +272,10 @@ def test_output_folders_are_ready_for_sample_perspectives(tree, tmp_path):
                 assert m["timestamp"] == truth[m["sequence"]]["stamps"][m["frame"]]
                 np.testing.assert_allclose(m["pose"], truth[m["sequence"]]["poses"][m["frame"]], rtol=0, atol=0)
     # the perspective frames of the same locations, for pack-images
-    fe = {(m["sequence"], m["frame"]) for m in _manifest(out / "image_02" / "train") + _manifest(out / "image_03" / "train")}
+    fe = {
+        (m["sequence"], m["frame"])
+        for m in _manifest(out / "image_02" / "train") + _manifest(out / "image_03" / "train")
+    }
     persp = _manifest(out / "perspective" / "train")
     assert {(m["sequence"], m["frame"]) for m in persp} == fe
     assert len(list_images(out / "perspective" / "train")) == len(persp)
@@ -259,7 +289,9 @@ def test_output_folders_are_ready_for_sample_perspectives(tree, tmp_path):
 def test_stride_sampling_keeps_unposed_frames(tree, tmp_path):
     root, truth = tree
     out = tmp_path / "out"
-    subsample_kitti360(root, out, Kitti360Config(sampling="stride", stride=10, held_out_fraction=0.0, perspective=""), progress=False)
+    subsample_kitti360(
+        root, out, Kitti360Config(sampling="stride", stride=10, held_out_fraction=0.0, perspective=""), progress=False
+    )
     for cam in ("image_02", "image_03"):
         got = {(m["sequence"], m["frame"]): m["pose"] for m in _manifest(out / cam / "train")}
         want = {(s, f) for s in truth for f in range(0, truth[s]["n"], 10) if _has_image(root, s, cam, f)}
@@ -273,7 +305,9 @@ def test_stride_sampling_keeps_unposed_frames(tree, tmp_path):
 def test_sequence_split(tree, tmp_path):
     root, truth = tree
     out = tmp_path / "out"
-    cfg = Kitti360Config(min_distance=3.0, split="sequence", held_out_sequences=("0003",), test_count=1000, perspective="")
+    cfg = Kitti360Config(
+        min_distance=3.0, split="sequence", held_out_sequences=("0003",), test_count=1000, perspective=""
+    )
     subsample_kitti360(root, out, cfg, progress=False)
     selected = ref_distance(root, truth, 3.0)
     for cam in ("image_02", "image_03"):
@@ -299,8 +333,6 @@ def test_rerun_resumes_with_the_same_files(tree, tmp_path):
     assert {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()} == files
     with pytest.raises(Exception, match="another config"):
         subsample_kitti360(root, out, Kitti360Config(min_distance=6.0), progress=False)
-
-
 
 
 def test_cli_errors_exit_2_and_write_nothing(tmp_path, capsys):
@@ -334,7 +366,12 @@ def test_cli_errors_exit_2_and_write_nothing(tmp_path, capsys):
 def test_cli_runs_and_reports(tree, tmp_path, capsys):
     root, _ = tree
     out = tmp_path / "out"
-    assert datagen_exit("kitti360", str(root), str(out), "--min-distance", "3", "--test-count", "4", "--sequences", "0000,0002") == 0
+    assert (
+        datagen_exit(
+            "kitti360", str(root), str(out), "--min-distance", "3", "--test-count", "4", "--sequences", "0000,0002"
+        )
+        == 0
+    )
     err = capsys.readouterr().err
     assert "2013_05_28_drive_0000_sync: 150 frames, 130 with pose" in err
     assert "no pose (distance sampling needs one)" in err
@@ -350,13 +387,26 @@ def test_real_kitti360_calibration(shared_dir, tmp_path):
     _build_tree(root, seqs={"2013_05_28_drive_0000_sync": (4, 0, [], [])}, fe_size=1400, missing=None, calib=False)
     (root / "calibration").mkdir()
     for cam in ("image_02", "image_03"):
-        (root / "calibration" / f"{cam}.yaml").write_bytes((shared_dir / "data" / "calib" / "kitti360" / f"{cam}.yaml").read_bytes())
+        (root / "calibration" / f"{cam}.yaml").write_bytes(
+            (shared_dir / "data" / "calib" / "kitti360" / f"{cam}.yaml").read_bytes()
+        )
     out = tmp_path / "out"
     subsample_kitti360(root, out, Kitti360Config(sampling="stride", stride=1, held_out_fraction=0.0), progress=False)
     cam = json.loads((out / "image_02" / "train" / "camera.json").read_text())
-    want = dict(model="mei", width=1400, height=1400, xi=2.2134047507854890, k1=1.6798235660113681e-02, k2=1.6548773243373522,
-                p1=4.2223943394772046e-04, p2=4.2462134260997584e-04, gamma1=1336.3220825849971, gamma2=1335.7883350012958,
-                u0=716.94323510126321, v0=705.76498308221585)
+    want = dict(
+        model="mei",
+        width=1400,
+        height=1400,
+        xi=2.2134047507854890,
+        k1=1.6798235660113681e-02,
+        k2=1.6548773243373522,
+        p1=4.2223943394772046e-04,
+        p2=4.2462134260997584e-04,
+        gamma1=1336.3220825849971,
+        gamma2=1335.7883350012958,
+        u0=716.94323510126321,
+        v0=705.76498308221585,
+    )
     assert {k: cam[k] for k in want} == want
     assert len(_manifest(out / "image_03" / "train")) == 4
 
@@ -365,7 +415,11 @@ def test_content_term_in_the_test_selection(tree, tmp_path):
     root, truth = tree
 
     def thumb(path):
-        g = cv2.resize(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE), (16, 16), interpolation=cv2.INTER_AREA).astype(float).ravel()
+        g = (
+            cv2.resize(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE), (16, 16), interpolation=cv2.INTER_AREA)
+            .astype(float)
+            .ravel()
+        )
         g -= g.mean()
         return list(g / np.linalg.norm(g)) if np.linalg.norm(g) > 0 else list(g)
 
@@ -376,8 +430,11 @@ def test_content_term_in_the_test_selection(tree, tmp_path):
         subsample_kitti360(root, out, cfg, progress=False)
         held = ref_split(ref_distance(root, truth, 3.0), 4, 0.25)
         pool = sorted((s, f) for s, f in held if _has_image(root, s, "image_02", f))
-        feats = [_feature(truth[s]["poses"][f], 10.0) + [weight * v for v in thumb(root / "data_2d_raw" / s / "image_02" / "data_rgb" / f"{f:010d}.png")]
-                 for s, f in pool]
+        feats = [
+            _feature(truth[s]["poses"][f], 10.0)
+            + [weight * v for v in thumb(root / "data_2d_raw" / s / "image_02" / "data_rgb" / f"{f:010d}.png")]
+            for s, f in pool
+        ]
         want = {pool[i] for i in ref_fps(feats, 4)}
         picks[weight] = {(m["sequence"], m["frame"]) for m in _manifest(out / "image_02" / "test")}
         assert picks[weight] == want

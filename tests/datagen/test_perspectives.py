@@ -25,7 +25,10 @@ FE = 128  # input fisheye size; stored size 64
 
 def faces(shared: Path, name: str, gray: bool = False) -> dict:
     d = shared / "data" / "cubemaps" / name
-    return {f: cv2.cvtColor(cv2.imread(str(d / f"{f}.png")), cv2.COLOR_BGR2GRAY if gray else cv2.COLOR_BGR2RGB) for f in "FRBLUD"}
+    return {
+        f: cv2.cvtColor(cv2.imread(str(d / f"{f}.png")), cv2.COLOR_BGR2GRAY if gray else cv2.COLOR_BGR2RGB)
+        for f in "FRBLUD"
+    }
 
 
 def run(args, capsys=None) -> tuple[int, str]:
@@ -57,7 +60,9 @@ def fisheye_dir(shared_dir, tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def hybrid_set(fisheye_dir, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sets") / "h1"
-    code, _ = run(["sample-perspectives", fisheye_dir, out, "--k", 2, "--size", 64, "--samples-per-shard", 2, "--seed", 3])
+    code, _ = run(
+        ["sample-perspectives", fisheye_dir, out, "--k", 2, "--size", 64, "--samples-per-shard", 2, "--seed", 3]
+    )
     assert code == 0
     return out
 
@@ -82,9 +87,14 @@ def test_sample_perspectives_end_to_end(hybrid_set, fisheye_dir):
         # the stored fisheye: the input resized with INTER_AREA, and the camera of that image
         np.testing.assert_array_equal(smp["fisheye/image"], cv2.resize(src, (64, 64), interpolation=cv2.INTER_AREA))
         assert camera_from_json(smp["fisheye/camera"]) == cam
-        views, Ks, Hs, P = smp["perspective/image"], smp["perspective/K"], smp["perspective/H"], smp["perspective/params"]
+        views, Ks, Hs, P = (
+            smp["perspective/image"],
+            smp["perspective/K"],
+            smp["perspective/H"],
+            smp["perspective/params"],
+        )
         assert views.shape == (2, 64, 64) and Ks.shape == Hs.shape == (2, 3, 3) and P.shape == (2, 9)
-        assert np.all(P >= lo) and np.all(P <= hi)
+        assert np.all(lo <= P) and np.all(hi >= P)
         angles = []
         for k in range(2):
             H0 = hg.compose_homography(P[k])
@@ -116,7 +126,19 @@ def test_workers_slices_and_resume_give_the_same_bytes(hybrid_set, fisheye_dir, 
     assert digests(two) == digests(hybrid_set)
     sliced = tmp_path / "sliced"
     for i in range(2):
-        assert run(["sample-perspectives", *[sliced if a is None else a for a in args], "--shard-index", i, "--num-shards", 2])[0] == 0
+        assert (
+            run(
+                [
+                    "sample-perspectives",
+                    *[sliced if a is None else a for a in args],
+                    "--shard-index",
+                    i,
+                    "--num-shards",
+                    2,
+                ]
+            )[0]
+            == 0
+        )
         assert not (sliced / "index.json").exists()
     merge_index(sliced)
     assert digests(sliced) == digests(hybrid_set)
@@ -140,7 +162,12 @@ def test_identity_view_equals_cube_map_pinhole(shared_dir):
     want = convert(env, Pinhole.from_K(K, 96, 96))
     err = np.abs(view - want).mean()
     assert err < 2.0
-    assert np.abs(render_perspective(fe, cam, K, hg.compose_homography([0, 1, 1, 0, 0, 0, 0, 0.05, 0]), (96, 96)) - want).mean() > 3 * err
+    assert (
+        np.abs(
+            render_perspective(fe, cam, K, hg.compose_homography([0, 1, 1, 0, 0, 0, 0, 0.05, 0]), (96, 96)) - want
+        ).mean()
+        > 3 * err
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,13 +202,21 @@ def test_sampled_views_match_the_cube_map(hybrid_set, shared_dir):
     errs, wrong = [], []
     for i in (0, 2, 4):  # yaw 0 images of park, hall, pillars
         smp = s.sample(i)
-        env = cube_environment({k: v.astype(np.float32) for k, v in faces(shared_dir, LOCATIONS[i // 2], gray=True).items()})
+        env = cube_environment(
+            {k: v.astype(np.float32) for k, v in faces(shared_dir, LOCATIONS[i // 2], gray=True).items()}
+        )
         for k in range(2):
             M = smp["perspective/K"][k] @ smp["perspective/H"][k]
             want = convert(env, ViewCamera(width=64, height=64, m=tuple(M.ravel())))
             errs.append(np.abs(smp["perspective/image"][k] - want).mean())
-            Mw = smp["perspective/K"][k] @ hg.compose_homography([0.1, 1, 1, 0, 0, 0, 0, 0, 0]) @ smp["perspective/H"][k]
-            wrong.append(np.abs(smp["perspective/image"][k] - convert(env, ViewCamera(width=64, height=64, m=tuple(Mw.ravel())))).mean())
+            Mw = (
+                smp["perspective/K"][k] @ hg.compose_homography([0.1, 1, 1, 0, 0, 0, 0, 0, 0]) @ smp["perspective/H"][k]
+            )
+            wrong.append(
+                np.abs(
+                    smp["perspective/image"][k] - convert(env, ViewCamera(width=64, height=64, m=tuple(Mw.ravel())))
+                ).mean()
+            )
     assert max(errs) < 8 and np.mean(errs) < 0.5 * np.mean(wrong), (errs, wrong)
 
 
@@ -189,7 +224,26 @@ def test_split_by_location(fisheye_dir, tmp_path):
     ids = {}
     for split in ("train", "test"):
         out = tmp_path / split
-        assert run(["sample-perspectives", fisheye_dir, out, "--k", 1, "--size", 32, "--split", split, "--test-fraction", 0.5, "--seed", 1])[0] == 0
+        assert (
+            run(
+                [
+                    "sample-perspectives",
+                    fisheye_dir,
+                    out,
+                    "--k",
+                    1,
+                    "--size",
+                    32,
+                    "--split",
+                    split,
+                    "--test-fraction",
+                    0.5,
+                    "--seed",
+                    1,
+                ]
+            )[0]
+            == 0
+        )
         s = ShardSet(out)
         ids[split] = [s.sample(i)["source/id"] for i in range(len(s))]
     loc = {split: {i.rsplit("_", 1)[0] for i in v} for split, v in ids.items()}
@@ -234,7 +288,7 @@ def test_pack_images(shared_dir, tmp_path):
     assert [s.sample(i)["source/id"] for i in range(2)] == ["a.png", "sub/b.png"]
     a = cv2.imread(str(d / "a.png"), cv2.IMREAD_GRAYSCALE)  # 256 rows x 200 cols -> crop 133 rows
     top = (256 - round(200 / 1.5)) // 2
-    want = cv2.resize(a[top:top + round(200 / 1.5)], (48, 32), interpolation=cv2.INTER_AREA)
+    want = cv2.resize(a[top : top + round(200 / 1.5)], (48, 32), interpolation=cv2.INTER_AREA)
     np.testing.assert_array_equal(s.sample(0)["image"], want)
     assert s.sample(1)["image"].shape == (32, 48)
     assert run(["pack-images", tmp_path / "empty_missing", tmp_path / "o"])[0] == 2
@@ -254,13 +308,21 @@ def test_pack_pairs(shared_dir, tmp_path, capsys):
     lines = []
     for i, (loc, yaw) in enumerate((("park", 40.0), ("hall", -25.0))):
         env = cube_environment({k: v.astype(np.float32) for k, v in faces(shared_dir, loc, gray=True).items()})
-        R = R_y(-yaw) @ np.array([[1, 0, 0], [0, math.cos(0.2), -math.sin(0.2)], [0, math.sin(0.2), math.cos(0.2)]])  # R_persp_from_fisheye
+        R = R_y(-yaw) @ np.array(
+            [[1, 0, 0], [0, math.cos(0.2), -math.sin(0.2)], [0, math.sin(0.2), math.cos(0.2)]]
+        )  # R_persp_from_fisheye
         cv2.imwrite(str(d / f"fe{i}.png"), np.clip(convert(env, cam), 0, 255).round().astype(np.uint8))
         # the perspective camera's rays in the fisheye (= cube) frame: R_cube_from_persp = R^T
         pe = convert(env, Pinhole.from_K(K, 96, 72), R.T)
         cv2.imwrite(str(d / f"pe{i}.png"), np.clip(pe, 0, 255).round().astype(np.uint8))
-        line = {"id": f"p{i}", "fisheye": f"fe{i}.png", "perspective": f"pe{i}.png", "K": K.tolist(),
-                "R_persp_from_fisheye": R.tolist(), "fisheye_camera": "fisheye.json" if i == 0 else cam.to_dict()}
+        line = {
+            "id": f"p{i}",
+            "fisheye": f"fe{i}.png",
+            "perspective": f"pe{i}.png",
+            "K": K.tolist(),
+            "R_persp_from_fisheye": R.tolist(),
+            "fisheye_camera": "fisheye.json" if i == 0 else cam.to_dict(),
+        }
         if i == 0:
             line["difficulty"] = "near"
         lines.append(json.dumps(line))
@@ -283,8 +345,12 @@ def test_pack_pairs(shared_dir, tmp_path, capsys):
         # the stored geometry explains the stored images: the view rendered from the stored
         # fisheye by (K, H) matches the stored perspective image, and H = I does not
         persp = smp["perspective/image"][0].astype(float)
-        err = np.abs(render_perspective(smp["fisheye/image"], fcam, smp["perspective/K"][0], R, (64, 64)) - persp).mean()
-        off = np.abs(render_perspective(smp["fisheye/image"], fcam, smp["perspective/K"][0], np.eye(3), (64, 64)) - persp).mean()
+        err = np.abs(
+            render_perspective(smp["fisheye/image"], fcam, smp["perspective/K"][0], R, (64, 64)) - persp
+        ).mean()
+        off = np.abs(
+            render_perspective(smp["fisheye/image"], fcam, smp["perspective/K"][0], np.eye(3), (64, 64)) - persp
+        ).mean()
         assert err < 10 and err < 0.5 * off, (err, off)
     # native sizes (the default): images, camera and K exactly as given
     nat = tmp_path / "native"

@@ -13,8 +13,6 @@ from datagen.provenance import read_sources
 from hybridpoint.io import InputError
 
 
-
-
 def test_cubemap_sources_reach_the_hybrid_card(tmp_path, repo_dir):
     cubes = tmp_path / "cubes"
     shutil.copytree(repo_dir / "data" / "cubemaps" / "hall", cubes / "hall")
@@ -22,7 +20,10 @@ def test_cubemap_sources_reach_the_hybrid_card(tmp_path, repo_dir):
     (cubes / "sources.json").write_text(json.dumps(sources))
     assert datagen_exit("cubemap2fisheye", str(cubes), str(tmp_path / "fe"), "--layout", "faces", "--size", "96") == 0
     assert read_sources(tmp_path / "fe") == sources
-    assert datagen_exit("sample-perspectives", str(tmp_path / "fe"), str(tmp_path / "set"), "--k", "1", "--size", "64") == 0
+    assert (
+        datagen_exit("sample-perspectives", str(tmp_path / "fe"), str(tmp_path / "set"), "--k", "1", "--size", "64")
+        == 0
+    )
     front = parse_front_matter((tmp_path / "set" / "DATACARD.md").read_text())
     assert front["sources"] == sources and front["licence"].startswith("CC0")
 

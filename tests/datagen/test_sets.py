@@ -34,21 +34,33 @@ def fake_hybrid(i: int, seed: int = 11, real_every: int = 0) -> dict:
     if real_every and i % real_every == 0:
         params[0] = np.nan
     K = np.tile(np.diag([rng.uniform(4, 6), 5.0, 1.0]), (k, 1, 1))
-    return {"fisheye/image": rng.integers(0, 256, (16, 16), dtype=np.uint8), "fisheye/camera": json.dumps(cam),
-            "perspective/image": rng.integers(0, 256, (k, 8, 8), dtype=np.uint8), "perspective/K": K,
-            "perspective/H": np.tile(np.eye(3), (k, 1, 1)), "perspective/params": params, "source/id": f"loc{i % 4}"}
+    return {
+        "fisheye/image": rng.integers(0, 256, (16, 16), dtype=np.uint8),
+        "fisheye/camera": json.dumps(cam),
+        "perspective/image": rng.integers(0, 256, (k, 8, 8), dtype=np.uint8),
+        "perspective/K": K,
+        "perspective/H": np.tile(np.eye(3), (k, 1, 1)),
+        "perspective/params": params,
+        "source/id": f"loc{i % 4}",
+    }
 
 
 def fake_shapes(i: int, seed: int = 2) -> dict:
     rng = np.random.default_rng([seed, i])
     n = int(rng.integers(1, 9))
-    return {"image": rng.integers(0, 256, (16, 16), dtype=np.uint8),
-            "keypoints": rng.uniform(0, 15, (n, 2)).astype(np.float32), "source/id": f"s{i}"}
+    return {
+        "image": rng.integers(0, 256, (16, 16), dtype=np.uint8),
+        "keypoints": rng.uniform(0, 15, (n, 2)).astype(np.float32),
+        "source/id": f"s{i}",
+    }
 
 
 CONFIG = {"seed": 11, "k": 2}
-FACTS = {"name": "test set", "sources": [{"name": "unit test", "licence": "MIT", "url": "https://example.org"}],
-         "splits": {"split": "train", "by": "source location"}}
+FACTS = {
+    "name": "test set",
+    "sources": [{"name": "unit test", "licence": "MIT", "url": "https://example.org"}],
+    "splits": {"split": "train", "by": "source location"},
+}
 
 
 def cli(argv, capsys) -> tuple[int, str]:
@@ -125,8 +137,15 @@ def test_card_facts_match_independent_statistics(tmp_path):
     assert fm["bytes"] == sum(p.stat().st_size for p in d.glob("shard-*.h5"))
     assert fm["distinct_sources"] == 4 and fm["seeds"] == 11 and fm["licence"] is None
     assert fm["generator"].startswith("hybridpoint ")
-    for section in ("## Summary", "## Intended uses", "## Out-of-scope uses", "## Structure",
-                    "## How it was made", "## Limitations", "## Citation"):
+    for section in (
+        "## Summary",
+        "## Intended uses",
+        "## Out-of-scope uses",
+        "## Structure",
+        "## How it was made",
+        "## Limitations",
+        "## Citation",
+    ):
         assert section in text
     assert "licence MIT" in text
 
@@ -143,16 +162,31 @@ def test_shapes_card_keypoint_counts(tmp_path):
 
 def test_unknown_card_fact_is_an_error(tmp_path):
     with pytest.raises(ValueError, match="unknown keys"):
-        S.generate_set(tmp_path / "x", "shapes", 2, fake_shapes, {}, 2, card_writer=write_card, card_facts={"licnce": "MIT"})
+        S.generate_set(
+            tmp_path / "x", "shapes", 2, fake_shapes, {}, 2, card_writer=write_card, card_facts={"licnce": "MIT"}
+        )
     assert not (tmp_path / "x" / "index.json").exists()
 
 
-TEMPLATE_KEYS = ["dataset_name", "format", "kind", "generator", "config_sha256", "index_sha256", "count",
-                 "image_size", "seeds", "licence", "sources"]
+TEMPLATE_KEYS = [
+    "dataset_name",
+    "format",
+    "kind",
+    "generator",
+    "config_sha256",
+    "index_sha256",
+    "count",
+    "image_size",
+    "seeds",
+    "licence",
+    "sources",
+]
 
 
-@pytest.mark.parametrize("name, count, kind", [("gtav-hybrid", 41280, "hybrid"), ("kitti360-hybrid", 16000, "hybrid"),
-                                               ("synthetic-shapes", 2400000, "shapes")])
+@pytest.mark.parametrize(
+    "name, count, kind",
+    [("gtav-hybrid", 41280, "hybrid"), ("kitti360-hybrid", 16000, "hybrid"), ("synthetic-shapes", 2400000, "shapes")],
+)
 def test_hand_written_cards(repo_dir, name, count, kind):
     text = (repo_dir / "data_cards" / f"{name}.md").read_text()
     fm = parse_front_matter(text)

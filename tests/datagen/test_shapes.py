@@ -46,7 +46,9 @@ def test_labels_sit_on_corners_and_no_corner_is_unlabelled(primitive):
             if not _inner((x, y), w, h):
                 continue
             xi, yi = int(round(x)), int(round(y))
-            assert r[yi - 2:yi + 3, xi - 2:xi + 3].max() > 0.01, f"{primitive} #{i}: no corner at label ({x:.2f}, {y:.2f})"
+            assert r[yi - 2 : yi + 3, xi - 2 : xi + 3].max() > 0.01, (
+                f"{primitive} #{i}: no corner at label ({x:.2f}, {y:.2f})"
+            )
             labelled += 1
         peaks = np.argwhere((r == cv2.dilate(r, np.ones((7, 7), np.uint8))) & (r > 0.008))
         for y, x in peaks:
@@ -66,7 +68,7 @@ def test_labels_sit_on_corners_on_textured_images():
         for x, y in kps:
             if _inner((x, y), *img.shape[::-1]):
                 xi, yi = int(round(x)), int(round(y))
-                assert r[yi - 2:yi + 3, xi - 2:xi + 3].max() > 0.004, f"{prim} #{i} ({x:.1f}, {y:.1f})"
+                assert r[yi - 2 : yi + 3, xi - 2 : xi + 3].max() > 0.004, f"{prim} #{i} ({x:.1f}, {y:.1f})"
 
 
 def test_polygon_vertices_are_subpixel_exact():
@@ -161,15 +163,18 @@ def test_shapes_set_format_and_same_bytes_for_1_and_2_workers(tmp_path):
             want = make_sample(cfg, 10 + j)
             assert np.array_equal(img[j], want["image"])
             assert n[j] == len(want["keypoints"]) and np.array_equal(kp[j, : n[j]], want["keypoints"])
-            assert np.isnan(kp[j, n[j]:]).all()
+            assert np.isnan(kp[j, n[j] :]).all()
     assert json.loads((one / "index.json").read_text())["config"]["shapes"]["width"] == 64
-
-
 
 
 def test_cli(tmp_path, capsys):
     out = tmp_path / "s"
-    assert datagen_exit("synthetic-shapes", str(out), "--count", "4", "--size", "64x48", "--primitives", "cube,star", "--seed", "3") == 0
+    assert (
+        datagen_exit(
+            "synthetic-shapes", str(out), "--count", "4", "--size", "64x48", "--primitives", "cube,star", "--seed", "3"
+        )
+        == 0
+    )
     assert (out / "index.json").is_file() and (out / "DATACARD.md").is_file()
     idx = json.loads((out / "index.json").read_text())
     assert idx["count"] == 4 and idx["config"]["shapes"]["primitives"] == ["cube", "star"]

@@ -49,6 +49,7 @@ def some_homography(seed: int = 3) -> np.ndarray:
 
 # -- warps --------------------------------------------------------------------------------
 
+
 def test_warp_images_matches_cv2_warp_perspective():
     img = smooth_image(1)
     H = some_homography()
@@ -73,7 +74,9 @@ def test_warp_back_through_inverse_recovers_the_heatmap_where_visible():
     warped = warp_images(t, torch.from_numpy(H)[None])
     back = warp_images(warped, torch.from_numpy(np.linalg.inv(H))[None])[0, 0].numpy()
     Hp = pixel_homography(H, 64, 64)
-    ref = cv2.warpPerspective(cv2.warpPerspective(heat, Hp, (64, 64)), Hp, (64, 64), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    ref = cv2.warpPerspective(
+        cv2.warpPerspective(heat, Hp, (64, 64)), Hp, (64, 64), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    )
     # visible: the pixel's warped position lies well inside the warped image, and the pixel
     # well inside the original (the interpolation taps' sources must exist too)
     ys, xs = np.mgrid[0:64, 0:64].astype(np.float64)
@@ -110,10 +113,13 @@ def test_adapt_heatmaps_with_an_equivariant_detector_returns_the_input():
 
 # -- the identity case ------------------------------------------------------------------------
 
+
 def test_one_identity_homography_equals_the_plain_detector():
     net = tiny_net()
     imgs = np.stack([(smooth_image(s, sigma=1.0) * 255).astype(np.uint8) for s in (7, 8)])
-    cfg = merge(AdaptationConfig(), {"num_homographies": 1, "include_identity": True, "threshold": 0.0, "max_keypoints": 40})
+    cfg = merge(
+        AdaptationConfig(), {"num_homographies": 1, "include_identity": True, "threshold": 0.0, "max_keypoints": 40}
+    )
     Hs = np.stack([sample_adaptation_homographies(np.random.default_rng(i), 1, cfg.homography) for i in range(2)])
     assert np.array_equal(Hs, np.broadcast_to(np.eye(3), Hs.shape))
     fn = detector_heatmap_fn(net, CPU)
@@ -165,6 +171,7 @@ def test_homography_draws_are_seeded_and_keep_the_image_in_view():
 
 # -- whole sets ------------------------------------------------------------------------------
 
+
 def _image_sample(i: int) -> dict:
     return {"image": (smooth_image(100 + i, size=32, sigma=1.0) * 255).astype(np.uint8), "source/id": f"img{i}"}
 
@@ -175,9 +182,15 @@ def _hybrid_sample(i: int) -> dict:
     k = 2
     views = np.stack([(smooth_image(300 + 10 * i + j, size=16, sigma=1.0) * 255).astype(np.uint8) for j in range(k)])
     K = np.array([[8.0, 0, 7.5], [0, 8.0, 7.5], [0, 0, 1]])
-    return {"fisheye/image": fe, "fisheye/camera": cam.to_json(), "perspective/image": views,
-            "perspective/K": np.stack([K] * k), "perspective/H": np.stack([np.eye(3)] * k),
-            "perspective/params": np.full((k, 9), np.nan), "source/id": f"fe{i}"}
+    return {
+        "fisheye/image": fe,
+        "fisheye/camera": cam.to_json(),
+        "perspective/image": views,
+        "perspective/K": np.stack([K] * k),
+        "perspective/H": np.stack([np.eye(3)] * k),
+        "perspective/params": np.full((k, 9), np.nan),
+        "source/id": f"fe{i}",
+    }
 
 
 @pytest.fixture(scope="module")
@@ -201,11 +214,12 @@ def test_label_set_images_writes_per_shard_files_and_resumes(tmp_path, checkpoin
             assert f.attrs["source_sha256"] == e["sha256"] and f.attrs["detector"] == digest
             assert json.loads(f.attrs["config"])["num_homographies"] == 3
             kp = f["keypoints"][()]
-        assert np.isfinite(kp[:, 0]).all()      # threshold 0: every image has keypoints
+        assert np.isfinite(kp[:, 0]).all()  # threshold 0: every image has keypoints
         mtimes.append((out / e["name"]).stat().st_mtime_ns)
     # the same labels for the first sample computed directly
     fn = detector_heatmap_fn(HybridPoint.load(checkpoint).net, CPU)
     from hybridpoint.adaptation import homographies_for
+
     direct = label_images(fn, _image_sample(0)["image"][None], None, homographies_for(0, 0, cfg)[None], cfg, CPU)[0]
     with h5py.File(out / index["shards"][0]["name"], "r") as f:
         np.testing.assert_array_equal(f["keypoints"][0], direct)
@@ -227,8 +241,20 @@ def test_label_set_hybrid_labels_fisheye_and_every_view(tmp_path, checkpoint):
     from hybridpoint.cli.train import main
 
     with pytest.raises(SystemExit) as e:
-        main(["label", str(set_dir), "--checkpoint", str(checkpoint), "--name", "r1", "--num-homographies", "2",
-              "--config", str(_toml(tmp_path, "threshold = 0.0\nmax_keypoints = 8\nborder = 1\n"))])
+        main(
+            [
+                "label",
+                str(set_dir),
+                "--checkpoint",
+                str(checkpoint),
+                "--name",
+                "r1",
+                "--num-homographies",
+                "2",
+                "--config",
+                str(_toml(tmp_path, "threshold = 0.0\nmax_keypoints = 8\nborder = 1\n")),
+            ]
+        )
     assert e.value.code == 0
     out = set_dir / "labels" / "r1"
     mask = Equidistant(width=32, height=32, fx=10.0, fy=10.0, cx=15.5, cy=15.5, fov_deg=180.0).valid_mask()
@@ -253,7 +279,11 @@ def _toml(tmp_path, text: str):
 
 def test_label_set_refuses_shapes_sets(tmp_path, checkpoint):
     set_dir = tmp_path / "shapes"
-    sample = lambda i: {"image": np.zeros((16, 16), np.uint8), "keypoints": np.zeros((1, 2), np.float32), "source/id": str(i)}
+    sample = lambda i: {
+        "image": np.zeros((16, 16), np.uint8),
+        "keypoints": np.zeros((1, 2), np.float32),
+        "source/id": str(i),
+    }
     generate_set(set_dir, "shapes", 2, sample, {"t": 0}, samples_per_shard=2)
     with pytest.raises(InputError, match="shapes"):
         label_set(checkpoint, set_dir, tmp_path / "l", AdaptationConfig())
@@ -270,5 +300,9 @@ def test_erosion_matches_opencv_and_the_box_shortcut():
     # for the identity warp, the analytic box equals the eroded all-ones mask
     grid = _grid(torch.eye(3)[None], 40, 48)
     box = _inside_box(grid, 3)[0, 0].numpy()
-    np.testing.assert_array_equal(box, cv2.erode(np.ones((40, 48), np.float32), np.ones((7, 7), np.uint8),
-                                                 borderType=cv2.BORDER_CONSTANT, borderValue=0))
+    np.testing.assert_array_equal(
+        box,
+        cv2.erode(
+            np.ones((40, 48), np.float32), np.ones((7, 7), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0
+        ),
+    )

@@ -15,7 +15,7 @@ from hybridpoint.geometry.cameras import Equidistant
 from hybridpoint.labels import write_labels
 from hybridpoint.shards import generate_set, read_index
 
-SCRIPT = textwrap.dedent('''
+SCRIPT = textwrap.dedent("""
     import os, sys, torch
     from hybridpoint.config import merge
     from hybridpoint.train import TrainConfig, run_training
@@ -27,17 +27,22 @@ SCRIPT = textwrap.dedent('''
     run = run_training(cfg, out)
     torch.save(run.model.state_dict(), os.path.join(out, "weights.rank%d.pt" % run.dist.rank))
     torch.distributed.destroy_process_group()
-''')
+""")
 CAMERA = Equidistant(width=32, height=32, fx=10.0, fy=10.0, cx=15.5, cy=15.5, fov_deg=180.0)
 
 
 def sample(i: int) -> dict:
     rng = np.random.default_rng([21, i])
     K = np.array([[8.0, 0, 7.5], [0, 8.0, 7.5], [0, 0, 1]])
-    return {"fisheye/image": rng.integers(0, 255, (32, 32), dtype=np.uint8), "fisheye/camera": CAMERA.to_json(),
-            "perspective/image": rng.integers(0, 255, (2, 16, 16), dtype=np.uint8),
-            "perspective/K": np.stack([K, K]), "perspective/H": np.stack([np.eye(3)] * 2),
-            "perspective/params": np.full((2, 9), np.nan), "source/id": f"s{i}"}
+    return {
+        "fisheye/image": rng.integers(0, 255, (32, 32), dtype=np.uint8),
+        "fisheye/camera": CAMERA.to_json(),
+        "perspective/image": rng.integers(0, 255, (2, 16, 16), dtype=np.uint8),
+        "perspective/K": np.stack([K, K]),
+        "perspective/H": np.stack([np.eye(3)] * 2),
+        "perspective/params": np.full((2, 9), np.nan),
+        "source/id": f"s{i}",
+    }
 
 
 def write_random_labels(set_dir) -> None:
@@ -45,20 +50,35 @@ def write_random_labels(set_dir) -> None:
         rng = np.random.default_rng(len(e["name"]))
         fe = np.concatenate([rng.random((e["count"], 6, 2)) * 31, np.ones((e["count"], 6, 1))], -1)
         pv = np.concatenate([rng.random((e["count"], 2, 6, 2)) * 15, np.ones((e["count"], 2, 6, 1))], -1)
-        write_labels(set_dir / "labels" / "l" / e["name"], "hybrid",
-                     {"fisheye/keypoints": fe, "perspective/keypoints": pv}, e["sha256"], "test", {})
+        write_labels(
+            set_dir / "labels" / "l" / e["name"],
+            "hybrid",
+            {"fisheye/keypoints": fe, "perspective/keypoints": pv},
+            e["sha256"],
+            "test",
+            {},
+        )
 
 
 def test_two_cpu_processes_train_in_lockstep_on_disjoint_shards(tmp_path):
     shards = tmp_path / "hybrid"
-    generate_set(shards, "hybrid", 16, sample, {"test": "ddp"}, samples_per_shard=4)   # 4 shards: 2 per rank
+    generate_set(shards, "hybrid", 16, sample, {"test": "ddp"}, samples_per_shard=4)  # 4 shards: 2 per rank
     write_random_labels(shards)
     script = tmp_path / "ddp_run.py"
     script.write_text(SCRIPT)
     out = tmp_path / "run"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           str(script), str(shards), str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        str(script),
+        str(shards),
+        str(out),
+    ]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, res.stderr[-3000:]
     w0 = torch.load(out / "weights.rank0.pt")

@@ -17,7 +17,7 @@ def test_pad_keypoints_sorts_by_score_and_pads_with_nan():
     sc = rng.random(7)
     out = pad_keypoints(kp, sc, 10)
     assert out.shape == (10, 3) and out.dtype == np.float32
-    order = sorted(range(7), key=lambda i: -sc[i])      # brute-force reference
+    order = sorted(range(7), key=lambda i: -sc[i])  # brute-force reference
     np.testing.assert_allclose(out[:7, :2], kp[order], rtol=1e-6)
     np.testing.assert_allclose(out[:7, 2], sc[order], rtol=1e-6)
     assert np.isnan(out[7:]).all()
@@ -30,9 +30,15 @@ def test_write_read_round_trip_and_layout(tmp_path):
     fe[0, 0] = (1.0, 2.0, 0.5)
     pv = np.full((2, 3, 4, 3), np.nan, np.float32)
     pv[1, 2, 0] = (3.0, 4.0, 0.25)
-    path = write_labels(tmp_path / "shard-00000.h5", "hybrid", {"fisheye/keypoints": fe, "perspective/keypoints": pv},
-                        "ab" * 32, "cd" * 32, {"num_homographies": 3})
-    with h5py.File(path, "r") as f:   # the layout read with plain h5py, as other tools would
+    path = write_labels(
+        tmp_path / "shard-00000.h5",
+        "hybrid",
+        {"fisheye/keypoints": fe, "perspective/keypoints": pv},
+        "ab" * 32,
+        "cd" * 32,
+        {"num_homographies": 3},
+    )
+    with h5py.File(path, "r") as f:  # the layout read with plain h5py, as other tools would
         assert f.attrs["format"] == "hybridpoint-labels" and f.attrs["kind"] == "hybrid" and f.attrs["count"] == 2
         assert f.attrs["source_sha256"] == "ab" * 32 and f.attrs["detector"] == "cd" * 32
         np.testing.assert_array_equal(f["fisheye/keypoints"][()], fe)
@@ -44,7 +50,7 @@ def test_write_read_round_trip_and_layout(tmp_path):
     with pytest.raises(IndexError):
         r.sample(2)
     r.close()
-    assert [p.name for p in tmp_path.iterdir()] == ["shard-00000.h5"]   # no temporary left behind
+    assert [p.name for p in tmp_path.iterdir()] == ["shard-00000.h5"]  # no temporary left behind
 
 
 def test_bad_arrays_leave_nothing_behind(tmp_path):

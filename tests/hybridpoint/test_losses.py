@@ -34,7 +34,9 @@ def _cell_points(kps, hc, wc):
 
 
 KPS = [
-    np.array([[0.0, 0.0], [3.4, 7.6], [7.6, 1.0], [12.0, 9.0], [23.5, 15.49], [np.nan, np.nan], [-0.6, 3.0], [5.0, 20.0]]),
+    np.array(
+        [[0.0, 0.0], [3.4, 7.6], [7.6, 1.0], [12.0, 9.0], [23.5, 15.49], [np.nan, np.nan], [-0.6, 3.0], [5.0, 20.0]]
+    ),
     np.array([[17.0, 2.0], [18.0, 3.0], [19.0, 4.0], [30.0, 30.0]]),
 ]
 
@@ -104,7 +106,11 @@ def _equidistant_mapping(cam, K, H, persp_wh):
             theta = r
             if theta > fov:
                 continue
-            ray = np.array([mx / r * math.sin(theta), my / r * math.sin(theta), math.cos(theta)]) if r > 0 else np.array([0, 0, 1.0])
+            ray = (
+                np.array([mx / r * math.sin(theta), my / r * math.sin(theta), math.cos(theta)])
+                if r > 0
+                else np.array([0, 0, 1.0])
+            )
             y = K @ H @ ray
             if y[2] <= 0:
                 continue
@@ -159,7 +165,9 @@ def test_descriptor_loss_matches_explicit_computation(method):
     pd = _unit(rng.normal(size=(B, K, D, h2, w2)), 2)
     pos = rng.integers(-1, h2 * w2, size=(B, K, h * w))
     pos[1, 2] = -1  # a view without correspondences is left out of its sample's mean
-    loss = descriptor_loss(torch.from_numpy(fd).float(), torch.from_numpy(pd).float(), torch.from_numpy(pos), tau, method=method)
+    loss = descriptor_loss(
+        torch.from_numpy(fd).float(), torch.from_numpy(pd).float(), torch.from_numpy(pos), tau, method=method
+    )
     samples = []
     for b in range(B):
         views = []

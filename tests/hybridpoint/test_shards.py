@@ -32,8 +32,16 @@ SIZE = 24
 def fake_hybrid(i: int, seed: int = 7, k: int = 3, groups: bool = False) -> dict:
     rng = np.random.default_rng([seed, i])
     f = float(rng.uniform(5, 9))
-    cam = {"model": "equidistant", "width": SIZE, "height": SIZE, "fx": f, "fy": f,
-           "cx": (SIZE - 1) / 2, "cy": (SIZE - 1) / 2, "fov_deg": 185.0}
+    cam = {
+        "model": "equidistant",
+        "width": SIZE,
+        "height": SIZE,
+        "fx": f,
+        "fy": f,
+        "cx": (SIZE - 1) / 2,
+        "cy": (SIZE - 1) / 2,
+        "fov_deg": 185.0,
+    }
     K = np.zeros((k, 3, 3))
     K[:, 0, 0] = K[:, 1, 1] = rng.uniform(4, 8, k)
     K[:, 0, 2] = K[:, 1, 2] = 5.5
@@ -146,9 +154,15 @@ def test_outside_reader_plain_h5py(tmp_path):
         assert f.attrs["kind"] == "hybrid" and f.attrs["count"] == 5
         assert json.loads(f.attrs["config"]) == CONFIG
         k = 3
-        shapes = {"fisheye/image": (5, SIZE, SIZE), "fisheye/camera": (5,), "perspective/image": (5, k, 12, 12),
-                  "perspective/K": (5, k, 3, 3), "perspective/H": (5, k, 3, 3), "perspective/params": (5, k, 9),
-                  "source/id": (5,)}
+        shapes = {
+            "fisheye/image": (5, SIZE, SIZE),
+            "fisheye/camera": (5,),
+            "perspective/image": (5, k, 12, 12),
+            "perspective/K": (5, k, 3, 3),
+            "perspective/H": (5, k, 3, 3),
+            "perspective/params": (5, k, 9),
+            "source/id": (5,),
+        }
         for name, shape in shapes.items():
             ds = f[name]
             assert ds.shape == shape, name
@@ -159,7 +173,9 @@ def test_outside_reader_plain_h5py(tmp_path):
             assert f[name].dtype == np.float64
         assert h5py.check_string_dtype(f["source/id"].dtype).encoding == "utf-8"
         raw = f["fisheye/camera"][2]
-        assert isinstance(raw, bytes) and json.loads(raw.decode("utf-8")) == json.loads(fake_hybrid(2)["fisheye/camera"])
+        assert isinstance(raw, bytes) and json.loads(raw.decode("utf-8")) == json.loads(
+            fake_hybrid(2)["fisheye/camera"]
+        )
         np.testing.assert_array_equal(f["perspective/H"][4], fake_hybrid(4)["perspective/H"])
 
 
@@ -171,7 +187,7 @@ def test_shapes_padding_in_file(tmp_path):
     assert kp.dtype == np.float32 and num.dtype == np.int32
     assert kp.shape == (6, max(n), 2) and list(num) == n
     for i in range(6):
-        assert np.isnan(kp[i, n[i]:]).all() and np.isfinite(kp[i, : n[i]]).all()
+        assert np.isnan(kp[i, n[i] :]).all() and np.isfinite(kp[i, : n[i]]).all()
 
 
 def test_write_shard_has_no_timestamps(tmp_path):
@@ -208,8 +224,12 @@ def test_same_bytes_workers_and_job_array(tmp_path):
     two = make(tmp_path / "w2", count=11, sps=2, workers=2, card_writer=write_card)
     arr = tmp_path / "arr"
     for i in (1, 0):
-        part = S.generate_set(arr, "hybrid", 11, fake_hybrid, CONFIG, 2, shard_index=i, num_shards=2, card_writer=write_card)
-        assert part["format"] == "hybridpoint-shards-part" and [e["name"] for e in part["shards"]] == [S.shard_name(j) for j in range(i, 6, 2)]
+        part = S.generate_set(
+            arr, "hybrid", 11, fake_hybrid, CONFIG, 2, shard_index=i, num_shards=2, card_writer=write_card
+        )
+        assert part["format"] == "hybridpoint-shards-part" and [e["name"] for e in part["shards"]] == [
+            S.shard_name(j) for j in range(i, 6, 2)
+        ]
     assert not (arr / "index.json").exists()
     assert sorted(p.name for p in arr.glob("shard-*.h5")) == [S.shard_name(i) for i in range(6)]
     S.merge_index(arr, card_writer=write_card)
@@ -390,8 +410,9 @@ def test_dataloader_workers_open_lazily(tmp_path):
     d = make(tmp_path / "dl", "shapes", count=8, sps=2)
     ds = S.ShapesDataset(d, rank=0, world_size=1)
     ds[0]  # the parent holds an open handle now; workers must not use it
-    loader = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=2, collate_fn=_identity,
-                                         multiprocessing_context="fork")
+    loader = torch.utils.data.DataLoader(
+        ds, batch_size=None, num_workers=2, collate_fn=_identity, multiprocessing_context="fork"
+    )
     got = sorted((s["index"], s["source/id"]) for s in loader)
     assert got == [(i, f"s{i}") for i in range(8)]
 

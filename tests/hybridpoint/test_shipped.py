@@ -10,6 +10,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from conftest import REPO
 
 from hybridpoint.eval.matching import mutual_nearest_neighbours
 from hybridpoint.eval.methods import MethodConfig, OpenCVMethod
@@ -17,8 +18,6 @@ from hybridpoint.geometry.cameras import camera_from_json
 from hybridpoint.geometry.homography import fisheye_to_perspective
 from hybridpoint.models import HybridPoint, shipped_checkpoint
 from hybridpoint.models.hybrid_aliked import HybridAliked
-
-from conftest import REPO
 
 EX = REPO / "data" / "examples"
 
@@ -50,15 +49,21 @@ def test_shipped_model_matches_the_example_pair():
     fe, pe, cam, K, H = example()
     m = HybridPoint.load()
     f, p = m.extract([fe, pe], max_keypoints=1000, fisheye=[True, False])
-    c_ours, n_ours = correct_matches(f["keypoints"], f["descriptors"], p["keypoints"][:300], p["descriptors"][:300], cam, K, H)
+    c_ours, n_ours = correct_matches(
+        f["keypoints"], f["descriptors"], p["keypoints"][:300], p["descriptors"][:300], cam, K, H
+    )
     assert c_ours >= 20 and c_ours / n_ours >= 0.5, (c_ours, n_ours)  # all keypoints: no shared-region restriction here
     # the same check finds SIFT's correct matches on this pair (a sanity check of the ground truth)
     sift = OpenCVMethod("sift", MethodConfig())
     a, b = sift.extract(fe), sift.extract(pe)
-    c_sift, n_sift = correct_matches(a.keypoints[:1000], a.descriptors[:1000], b.keypoints[:300], b.descriptors[:300], cam, K, H)
+    c_sift, n_sift = correct_matches(
+        a.keypoints[:1000], a.descriptors[:1000], b.keypoints[:300], b.descriptors[:300], cam, K, H
+    )
     assert c_sift >= 10 and c_sift / n_sift >= 0.5, (c_sift, n_sift)
     # and a wrong ground truth (another view's H) finds almost none
-    c_wrong, _ = correct_matches(f["keypoints"], f["descriptors"], p["keypoints"][:300], p["descriptors"][:300], cam, K, H.T)
+    c_wrong, _ = correct_matches(
+        f["keypoints"], f["descriptors"], p["keypoints"][:300], p["descriptors"][:300], cam, K, H.T
+    )
     assert c_wrong < 0.2 * c_ours
 
 
@@ -68,8 +73,19 @@ def test_hybrid_match_runs_out_of_the_box(tmp_path):
     view = json.loads((EX / "view.json").read_text())
     K = view["K"]
     with pytest.raises(SystemExit) as e:
-        main([str(EX / "fisheye.png"), str(EX / "perspective.png"), "--camera", str(EX / "camera.json"), "--perspective-K",
-              f"{K[0][0]},{K[1][1]},{K[0][2]},{K[1][2]}", "--estimate", "--out", str(tmp_path / "m")])
+        main(
+            [
+                str(EX / "fisheye.png"),
+                str(EX / "perspective.png"),
+                "--camera",
+                str(EX / "camera.json"),
+                "--perspective-K",
+                f"{K[0][0]},{K[1][1]},{K[0][2]},{K[1][2]}",
+                "--estimate",
+                "--out",
+                str(tmp_path / "m"),
+            ]
+        )
     assert e.value.code == 0
     out = json.loads((tmp_path / "m" / "matches.json").read_text())
     assert out["method"]["checkpoint"].endswith("hybridpoint-aliked-n16.pt")

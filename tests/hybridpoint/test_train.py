@@ -19,8 +19,14 @@ from hybridpoint.shards import generate_set, read_index
 from hybridpoint.train import EpochBatchSampler, NonFiniteLoss, TrainConfig, run_training, train
 
 CAMERA = Equidistant(width=64, height=64, fx=64 / np.pi, fy=64 / np.pi, cx=31.5, cy=31.5, fov_deg=180.0)
-VIEWS = HomographyConfig(size=(32, 32), fov_deg=(60.0, 80.0), trans_x=(-0.3, 0.3), trans_y=(-0.3, 0.3),
-                         shear_x=(-0.1, 0.1), shear_y=(-0.1, 0.1))
+VIEWS = HomographyConfig(
+    size=(32, 32),
+    fov_deg=(60.0, 80.0),
+    trans_x=(-0.3, 0.3),
+    trans_y=(-0.3, 0.3),
+    shear_x=(-0.1, 0.1),
+    shear_y=(-0.1, 0.1),
+)
 
 
 def rectangles(rng, size: int, n: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -30,7 +36,7 @@ def rectangles(rng, size: int, n: int = 3) -> tuple[np.ndarray, np.ndarray]:
     for _ in range(n):
         x0, y0 = rng.integers(2, size // 2, 2)
         x1, y1 = x0 + rng.integers(6, size // 2 - 2, 2)
-        img[y0:y1 + 1, x0:x1 + 1] = rng.integers(110, 250)
+        img[y0 : y1 + 1, x0 : x1 + 1] = rng.integers(110, 250)
         kps += [(x0, y0), (x1, y0), (x0, y1), (x1, y1)]
     return img, np.array(kps, np.float32)
 
@@ -46,9 +52,15 @@ def hybrid_sample(i: int, k: int = 2) -> dict:
     fe = fe * CAMERA.valid_mask()
     Ks, Hs = zip(*[sample_view(rng, CAMERA, VIEWS)[:2] for _ in range(k)])
     views = np.stack([render_perspective(fe, CAMERA, K, H, VIEWS.size) for K, H in zip(Ks, Hs)])
-    return {"fisheye/image": fe, "fisheye/camera": CAMERA.to_json(), "perspective/image": views,
-            "perspective/K": np.stack(Ks), "perspective/H": np.stack(Hs), "perspective/params": np.full((k, 9), np.nan),
-            "source/id": f"fe{i}"}
+    return {
+        "fisheye/image": fe,
+        "fisheye/camera": CAMERA.to_json(),
+        "perspective/image": views,
+        "perspective/K": np.stack(Ks),
+        "perspective/H": np.stack(Hs),
+        "perspective/params": np.full((k, 9), np.nan),
+        "source/id": f"fe{i}",
+    }
 
 
 def write_hybrid_labels(set_dir, labels_dir, m: int = 64) -> None:
@@ -69,8 +81,14 @@ def write_hybrid_labels(set_dir, labels_dir, m: int = 64) -> None:
                 x2, ok = fisheye_to_perspective(kps, CAMERA, K, H, VIEWS.size)
                 views.append(pad_keypoints(np.round(x2[ok]), np.ones(ok.sum()), m))
             pv_rows.append(np.stack(views))
-        write_labels(labels_dir / e["name"], "hybrid", {"fisheye/keypoints": np.stack(fe_rows),
-                     "perspective/keypoints": np.stack(pv_rows)}, e["sha256"], "test", {})
+        write_labels(
+            labels_dir / e["name"],
+            "hybrid",
+            {"fisheye/keypoints": np.stack(fe_rows), "perspective/keypoints": np.stack(pv_rows)},
+            e["sha256"],
+            "test",
+            {},
+        )
         start += e["count"]
 
 
@@ -90,8 +108,14 @@ def hybrid_set(tmp_path_factory):
 
 
 def config(shards, labels=(), **over) -> TrainConfig:
-    base = {"model": "tiny", "steps": 8, "log_every": 1, "checkpoint_every": 4, "seed": 3,
-            "data": {"shards": [str(s) for s in shards], "labels": [str(x) for x in labels], "batch_size": 2, "workers": 0}}
+    base = {
+        "model": "tiny",
+        "steps": 8,
+        "log_every": 1,
+        "checkpoint_every": 4,
+        "seed": 3,
+        "data": {"shards": [str(s) for s in shards], "labels": [str(x) for x in labels], "batch_size": 2, "workers": 0},
+    }
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(base.get(k), dict):
             base[k] = {**base[k], **v}
@@ -106,14 +130,34 @@ def metrics(run_dir) -> list[dict]:
 
 # -- learning -----------------------------------------------------------------------------
 
+
 def test_tiny_model_overfits_a_handful_of_hybrid_samples(hybrid_set, tmp_path):
-    cfg = config([hybrid_set], [hybrid_set / "labels" / "l"], stage="joint", steps=40, log_every=5, checkpoint_every=40,
-                 optim={"lr": 3e-3}, loss={"gamma": 1.0}, data={"augment": {"enabled": False}})
+    cfg = config(
+        [hybrid_set],
+        [hybrid_set / "labels" / "l"],
+        stage="joint",
+        steps=40,
+        log_every=5,
+        checkpoint_every=40,
+        optim={"lr": 3e-3},
+        loss={"gamma": 1.0},
+        data={"augment": {"enabled": False}},
+    )
     train(cfg, tmp_path / "run")
     rows = metrics(tmp_path / "run")
     first, last = rows[0], rows[-1]
-    assert set(first) >= {"step", "loss", "det", "des", "det_fisheye", "det_perspective", "lr", "samples_per_s",
-                          "s_per_step", "data_wait_fraction"}
+    assert set(first) >= {
+        "step",
+        "loss",
+        "det",
+        "des",
+        "det_fisheye",
+        "det_perspective",
+        "lr",
+        "samples_per_s",
+        "s_per_step",
+        "data_wait_fraction",
+    }
     assert first["det"] / last["det"] > 3, (first, last)
     assert first["des"] / last["des"] > 3, (first, last)
     assert 0 <= last["data_wait_fraction"] <= 1
@@ -122,6 +166,7 @@ def test_tiny_model_overfits_a_handful_of_hybrid_samples(hybrid_set, tmp_path):
 
 
 # -- resume ---------------------------------------------------------------------------------
+
 
 def _weights(path) -> dict:
     return read_checkpoint(path)["model"]
@@ -134,7 +179,7 @@ def test_resume_reproduces_the_uninterrupted_run_exactly(shapes_set, tmp_path):
     part = merge(cfg, {"data": {"workers": 2}})
     train(part, tmp_path / "split", stop_at=4)
     assert read_checkpoint(tmp_path / "split" / "checkpoint.pt")["data_position"] == {"step": 4, "epoch": 0, "batch": 4}
-    with open(tmp_path / "split" / "metrics.jsonl", "a") as f:   # a row from a run that died after its checkpoint
+    with open(tmp_path / "split" / "metrics.jsonl", "a") as f:  # a row from a run that died after its checkpoint
         f.write(json.dumps({"step": 5, "loss": -1.0}) + "\n")
     train(cfg, tmp_path / "split", resume=True)
     a, b = metrics(tmp_path / "full"), metrics(tmp_path / "split")
@@ -158,20 +203,21 @@ def test_a_fresh_run_refuses_a_folder_with_a_checkpoint(shapes_set, tmp_path):
 def test_sampler_resumes_at_the_exact_batch_and_permutes_each_epoch():
     full = EpochBatchSampler(10, 3, seed=5, rank=1)
     it = iter(full)
-    batches = [next(it) for _ in range(9)]          # 3 epochs of 3 batches (one sample dropped per epoch)
+    batches = [next(it) for _ in range(9)]  # 3 epochs of 3 batches (one sample dropped per epoch)
     for start in (0, 2, 4, 7):
         it = iter(EpochBatchSampler(10, 3, seed=5, rank=1, start_step=start))
         assert [next(it) for _ in range(9 - start)] == batches[start:]
     for e in range(3):
-        ids = [i for b in batches[3 * e:3 * e + 3] for ep, i in b if ep == e]
+        ids = [i for b in batches[3 * e : 3 * e + 3] for ep, i in b if ep == e]
         assert len(set(ids)) == 9 and set(ids) <= set(range(10))
-        assert all(ep == e for b in batches[3 * e:3 * e + 3] for ep, _ in b)
+        assert all(ep == e for b in batches[3 * e : 3 * e + 3] for ep, _ in b)
     assert [i for _, i in batches[0]] != [i for _, i in batches[3]]
     with pytest.raises(InputError, match="fewer than one batch"):
         EpochBatchSampler(2, 3, seed=0)
 
 
 # -- failures ---------------------------------------------------------------------------------
+
 
 def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(shapes_set, tmp_path, monkeypatch):
     import hybridpoint.train as T
@@ -196,8 +242,24 @@ def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(shapes_set, 
 
     calls["n"] = 0
     with pytest.raises(SystemExit) as e:
-        main(["--shards", str(shapes_set), "--stage", "detector", "--model", "tiny", "--steps", "10",
-              "--batch-size", "2", "--workers", "0", "--out", str(tmp_path / "cli")])
+        main(
+            [
+                "--shards",
+                str(shapes_set),
+                "--stage",
+                "detector",
+                "--model",
+                "tiny",
+                "--steps",
+                "10",
+                "--batch-size",
+                "2",
+                "--workers",
+                "0",
+                "--out",
+                str(tmp_path / "cli"),
+            ]
+        )
     assert e.value.code == 3
 
 
@@ -251,7 +313,13 @@ def test_every_shipped_config_loads(repo_dir):
     from datagen.perspectives import PerspectivesConfig
 
     for p in paths:
-        base = AdaptationConfig() if "adaptation" in p.name else PerspectivesConfig() if "views" in p.name else TrainConfig()
+        base = (
+            AdaptationConfig()
+            if "adaptation" in p.name
+            else PerspectivesConfig()
+            if "views" in p.name
+            else TrainConfig()
+        )
         cfg = from_file(base, p)
         if "paper" in p.name and isinstance(cfg, TrainConfig):
             assert cfg.optim.lr == 1e-3 and cfg.loss.gamma == 0.001 and cfg.loss.tau == 0.15
@@ -267,11 +335,17 @@ def test_the_paper_chain_train_label_train(shapes_set, hybrid_set, tmp_path):
 
     det0 = train(config([shapes_set], steps=2), tmp_path / "det0")
     images = tmp_path / "images"
-    photo = lambda i: {"image": cv2.GaussianBlur(np.random.default_rng(i).integers(0, 255, (32, 32), dtype=np.uint8),
-                                                 (0, 0), 1.0), "source/id": f"p{i}"}
+    photo = lambda i: {
+        "image": cv2.GaussianBlur(np.random.default_rng(i).integers(0, 255, (32, 32), dtype=np.uint8), (0, 0), 1.0),
+        "source/id": f"p{i}",
+    }
     generate_set(images, "images", 4, photo, {"t": "photos"}, samples_per_shard=2)
-    labels = label_set(det0, images, images / "labels" / "round1",
-                       merge(AdaptationConfig(), {"num_homographies": 2, "threshold": 0.0, "max_keypoints": 16}))
+    labels = label_set(
+        det0,
+        images,
+        images / "labels" / "round1",
+        merge(AdaptationConfig(), {"num_homographies": 2, "threshold": 0.0, "max_keypoints": 16}),
+    )
     det1 = train(config([images], [labels], steps=2, init=str(det0)), tmp_path / "det1")
     assert [r["step"] for r in metrics(tmp_path / "det1")] == [1, 2]
     # the round started from det0's weights, not from a fresh model
@@ -295,7 +369,7 @@ def test_augmentation_is_photometric_seeded_and_bounded():
     a = augment(img, np.random.default_rng([1, 2]), cfg)
     b = augment(img, np.random.default_rng([1, 2]), cfg)
     assert np.array_equal(a, b) and a.dtype == np.float32 and a.min() >= 0 and a.max() <= 1
-    assert np.unravel_index(np.argmax(a), a.shape) == (10, 20)     # nothing moves
+    assert np.unravel_index(np.argmax(a), a.shape) == (10, 20)  # nothing moves
     # brightness alone: out = clip(gain * img + delta), gain and delta within their ranges
     bright = AugmentConfig(blur_prob=0.0, brightness_prob=1.0, noise_prob=0.0)
     ramp = np.tile(np.linspace(0.2, 0.8, 32, dtype=np.float32), (32, 1))
@@ -304,7 +378,10 @@ def test_augmentation_is_photometric_seeded_and_bounded():
     assert bright.contrast[0] <= gain <= bright.contrast[1] and abs(delta) <= bright.brightness_delta
     np.testing.assert_allclose(out, np.clip(gain * ramp + delta, 0, 1), atol=1e-5)
     # noise alone: zero-mean, its spread within the configured range
-    noisy = augment(np.full((64, 64), 0.5, np.float32), np.random.default_rng(6),
-                    AugmentConfig(blur_prob=0.0, brightness_prob=0.0, noise_prob=1.0, noise_sigma=(0.02, 0.03)))
+    noisy = augment(
+        np.full((64, 64), 0.5, np.float32),
+        np.random.default_rng(6),
+        AugmentConfig(blur_prob=0.0, brightness_prob=0.0, noise_prob=1.0, noise_sigma=(0.02, 0.03)),
+    )
     assert abs(noisy.mean() - 0.5) < 0.005 and 0.018 < noisy.std() < 0.032
     assert augment(ramp, np.random.default_rng(0), AugmentConfig(enabled=False)) is ramp

@@ -6,10 +6,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from conftest import REPO
 
 from pipelines import fetch_panoramas as fp
-
-from conftest import REPO
 
 
 def gl_files(name: str) -> dict:

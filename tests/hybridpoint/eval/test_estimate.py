@@ -141,7 +141,9 @@ def test_vectorised_ransac_equals_a_sequential_loop(monkeypatch, model):
         if key[0] > best_key[0] or (key[0] == best_key[0] and key[1] < best_key[1]):
             best, best_key = Mh, key
             w = key[0] / len(x2)
-            needed = 0 if w >= 1 else math.inf if w == 0 else math.ceil(math.log(1 - cfg.confidence) / math.log(1 - w**s))
+            needed = (
+                0 if w >= 1 else math.inf if w == 0 else math.ceil(math.log(1 - cfg.confidence) / math.log(1 - w**s))
+            )
     assert res.iterations == it
     np.testing.assert_allclose(res.matrix, best, atol=1e-9)
     assert res.num_inliers == best_key[0]

@@ -37,7 +37,9 @@ def make_sample(index: int, real: bool = False) -> dict:
     Ks, Hs, P, V = [], [], [], []
     for k in range(3):
         if real:
-            a = math.radians(25.0 * (k - 1))  # a "rig": rotations about y, the views reach outside 185 degrees at k != 1
+            a = math.radians(
+                25.0 * (k - 1)
+            )  # a "rig": rotations about y, the views reach outside 185 degrees at k != 1
             H = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
             K = np.array([[40.0, 0, 47.5], [0, 40.0, 47.5], [0, 0, 1]])
             p = np.full(9, np.nan)
@@ -45,9 +47,14 @@ def make_sample(index: int, real: bool = False) -> dict:
             K, H, p = sample_view(rng, CAM, HomographyConfig(size=(96, 96)))
         Ks.append(K), Hs.append(H), P.append(p), V.append(render_perspective(fe, CAM, K, H, (96, 96)))
     return {
-        "fisheye/image": fe, "fisheye/camera": CAM.to_json(), "perspective/image": np.stack(V),
-        "perspective/K": np.stack(Ks), "perspective/H": np.stack(Hs), "perspective/params": np.stack(P),
-        "source/id": f"loc{index}", "source/group": "near" if index % 2 == 0 else "far",
+        "fisheye/image": fe,
+        "fisheye/camera": CAM.to_json(),
+        "perspective/image": np.stack(V),
+        "perspective/K": np.stack(Ks),
+        "perspective/H": np.stack(Hs),
+        "perspective/params": np.stack(P),
+        "source/id": f"loc{index}",
+        "source/group": "near" if index % 2 == 0 else "far",
     }
 
 
@@ -123,7 +130,10 @@ def test_evaluate_synthetic(synthetic_set, tiny_checkpoint, tmp_path):
     assert res["methods"]["sift"]["all"]["mms@5"] > 0.05
     report = (out / "report.md").read_text()
     sift = res["methods"]["sift"]["all"]
-    assert f"| sift | {sift['mms@3']:.3f} | {sift['mms@5']:.3f} | {sift['matches']:.1f} | {sift['rep@3']:.3f} | {sift['rep@5']:.3f} |" in report
+    assert (
+        f"| sift | {sift['mms@3']:.3f} | {sift['mms@5']:.3f} | {sift['matches']:.1f} | {sift['rep@3']:.3f} | {sift['rep@5']:.3f} |"
+        in report
+    )
     assert "## Set group `near` (source/group)" in report and "degrees off the fisheye axis" in report
     figs = sorted((out / "figures").glob("*.png"))
     assert [f.name for f in figs] == ["00000_loc0_0.png", "00002_loc2_2.png"]
@@ -180,11 +190,33 @@ def test_cli_config_file(synthetic_set, tmp_path):
 
     (tmp_path / "bad.toml").write_text("max_fisheye = 10\nepss = [1]\n")
     with pytest.raises(SystemExit) as e:
-        main([str(synthetic_set), "--methods", "sift", "--config", str(tmp_path / "bad.toml"), "--out", str(tmp_path / "o")])
+        main(
+            [
+                str(synthetic_set),
+                "--methods",
+                "sift",
+                "--config",
+                str(tmp_path / "bad.toml"),
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
     assert e.value.code == 2
-    (tmp_path / "ok.toml").write_text("max_fisheye = 10\nmax_perspective = 5\neps = [4]\nfigures = 0\n[method]\nmax_keypoints = 50\n")
+    (tmp_path / "ok.toml").write_text(
+        "max_fisheye = 10\nmax_perspective = 5\neps = [4]\nfigures = 0\n[method]\nmax_keypoints = 50\n"
+    )
     with pytest.raises(SystemExit) as e:
-        main([str(synthetic_set), "--methods", "sift", "--config", str(tmp_path / "ok.toml"), "--out", str(tmp_path / "o")])
+        main(
+            [
+                str(synthetic_set),
+                "--methods",
+                "sift",
+                "--config",
+                str(tmp_path / "ok.toml"),
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
     assert e.value.code == 0
     res = json.loads((tmp_path / "o" / "results.json").read_text())
     assert res["config"]["max_fisheye"] == 10 and res["config"]["method"]["max_keypoints"] == 50

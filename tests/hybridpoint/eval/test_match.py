@@ -46,8 +46,23 @@ def run(args):
 
 
 def test_sift_estimate_recovers_rotation(pair, tmp_path, capsys):
-    code = run([pair / "fe.png", pair / "persp.png", "--camera", pair / "camera.json", "--method", "sift",
-                "--perspective-K", "320,320,319.5,239.5", "--estimate", "--model", "rotation", "--out", tmp_path])
+    code = run(
+        [
+            pair / "fe.png",
+            pair / "persp.png",
+            "--camera",
+            pair / "camera.json",
+            "--method",
+            "sift",
+            "--perspective-K",
+            "320,320,319.5,239.5",
+            "--estimate",
+            "--model",
+            "rotation",
+            "--out",
+            tmp_path,
+        ]
+    )
     assert code == 0
     res = json.loads((tmp_path / "matches.json").read_text())
     out = capsys.readouterr().out
@@ -75,8 +90,21 @@ def test_ours_tiny_checkpoint_homography(pair, tmp_path):
     torch.manual_seed(0)
     ckpt = tmp_path / "tiny.pt"
     HybridPoint(build_model("tiny")).save(ckpt)
-    code = run([pair / "fe.png", pair / "persp.png", "--camera", pair / "camera.json", "--checkpoint", ckpt,
-                "--perspective-K", pair / "K.json", "--estimate", "--out", tmp_path / "o"])
+    code = run(
+        [
+            pair / "fe.png",
+            pair / "persp.png",
+            "--camera",
+            pair / "camera.json",
+            "--checkpoint",
+            ckpt,
+            "--perspective-K",
+            pair / "K.json",
+            "--estimate",
+            "--out",
+            tmp_path / "o",
+        ]
+    )
     assert code == 0
     res = json.loads((tmp_path / "o" / "matches.json").read_text())
     assert res["keypoints"][0] <= 1000 and res["keypoints"][1] <= 300 and res["num_matches"] > 0
@@ -84,23 +112,52 @@ def test_ours_tiny_checkpoint_homography(pair, tmp_path):
 
 
 def test_bad_inputs(pair, tmp_path):
-    base = [pair / "fe.png", pair / "persp.png", "--camera", pair / "camera.json", "--method", "sift", "--out", tmp_path]
+    base = [
+        pair / "fe.png",
+        pair / "persp.png",
+        "--camera",
+        pair / "camera.json",
+        "--method",
+        "sift",
+        "--out",
+        tmp_path,
+    ]
     assert run(base + ["--estimate"]) == 2  # no K
     assert run(base + ["--perspective-K", "1,2,3"]) == 2
     small = CAM.resized(320, 320)
     save_camera(small, tmp_path / "small.json")
-    assert run([pair / "fe.png", pair / "persp.png", "--camera", tmp_path / "small.json", "--method", "sift", "--out", tmp_path]) == 2
-    assert run(base[:2] + ["--camera", pair / "camera.json", "--checkpoint", tmp_path / "nope.pt", "--out", tmp_path]) == 2
+    assert (
+        run(
+            [
+                pair / "fe.png",
+                pair / "persp.png",
+                "--camera",
+                tmp_path / "small.json",
+                "--method",
+                "sift",
+                "--out",
+                tmp_path,
+            ]
+        )
+        == 2
+    )
+    assert (
+        run(base[:2] + ["--camera", pair / "camera.json", "--checkpoint", tmp_path / "nope.pt", "--out", tmp_path]) == 2
+    )
     assert not (tmp_path / "matches.json").exists()
     # ours without --checkpoint is the shipped model
     assert run(base[:2] + ["--camera", pair / "camera.json", "--out", tmp_path / "shipped"]) == 0
-    assert json.loads((tmp_path / "shipped" / "matches.json").read_text())["method"]["checkpoint"].endswith("hybridpoint-aliked-n16.pt")
+    assert json.loads((tmp_path / "shipped" / "matches.json").read_text())["method"]["checkpoint"].endswith(
+        "hybridpoint-aliked-n16.pt"
+    )
     assert run(["--help"]) == 0
 
 
 def test_parse_K(tmp_path):
     np.testing.assert_allclose(parse_K("100,110,50,40"), [[100, 0, 50], [0, 110, 40], [0, 0, 1]])
-    (tmp_path / "p.json").write_text(json.dumps({"model": "pinhole", "width": 10, "height": 10, "fx": 5, "fy": 6, "cx": 4.5, "cy": 4.5}))
+    (tmp_path / "p.json").write_text(
+        json.dumps({"model": "pinhole", "width": 10, "height": 10, "fx": 5, "fy": 6, "cx": 4.5, "cy": 4.5})
+    )
     np.testing.assert_allclose(parse_K(str(tmp_path / "p.json")), [[5, 0, 4.5], [0, 6, 4.5], [0, 0, 1]])
     (tmp_path / "bad.json").write_text("[[1, 2], [3, 4]]")
     with pytest.raises(InputError, match="3x3"):
@@ -113,7 +170,11 @@ def test_stage_timings_and_fisheye_points_inside_the_circle(pair, tmp_path):
     from hybridpoint.eval.matching import MatchConfig, match_images
 
     t: dict = {}
-    res = match_images(pair / "fe.png", pair / "persp.png", pair / "camera.json", tmp_path, MatchConfig(method="sift"), timings=t)
-    assert set(t) == {"read", "load", "extract", "match", "estimate", "figure", "write"} and all(v >= 0 for v in t.values())
+    res = match_images(
+        pair / "fe.png", pair / "persp.png", pair / "camera.json", tmp_path, MatchConfig(method="sift"), timings=t
+    )
+    assert set(t) == {"read", "load", "extract", "match", "estimate", "figure", "write"} and all(
+        v >= 0 for v in t.values()
+    )
     x1 = np.array(res["matches"])[:, :2]
     assert CAM.unproject(x1)[1].all() and res["num_matches"] > 20

@@ -107,7 +107,9 @@ def test_pair_metrics_match_brute_force(rot_deg, binary, budget):
     mp, kp1, s1, d1, kp2, s2, d2 = make_scene(rot_deg, seed=int(rot_deg) + binary, binary=binary)
     eps = (3.0, 5.0)
     want, c1, c2, want_matches = brute_force(mp, kp1, s1, d1, kp2, s2, d2, eps, binary, *budget)
-    got, kept, m, err = metrics.pair_metrics(kp1, s1, d1, kp2, s2, d2, mp.to_perspective, mp.to_fisheye, eps, binary, *budget)
+    got, kept, m, err = metrics.pair_metrics(
+        kp1, s1, d1, kp2, s2, d2, mp.to_perspective, mp.to_fisheye, eps, binary, *budget
+    )
     assert list(kept.idx1) == c1 and list(kept.idx2) == c2
     assert sorted((int(kept.idx1[i]), int(kept.idx2[j])) for i, j in m) == sorted(want_matches)
     for k, v in want.items():

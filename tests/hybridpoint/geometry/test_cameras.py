@@ -55,7 +55,9 @@ def synthetic_cameras() -> dict[str, CameraModel]:
         "orthographic": MODELS["orthographic"](**base, fx=40.0, fy=38.0, cx=49.3, cy=38.1, fov_deg=180.0),
         "kannala_brandt": KannalaBrandt(**base, **f, k1=0.05, k2=-0.01, k3=0.002, k4=-0.0005, fov_deg=210.0),
         "mei": Mei(**base, xi=1.6, k1=0.05, k2=0.2, p1=1e-3, p2=-2e-3, gamma1=60.0, gamma2=62.0, u0=49.3, v0=38.1),
-        "mei_fov": Mei(**base, xi=0.8, k1=-0.05, k2=0.01, p1=0.0, p2=0.0, gamma1=30.0, gamma2=31.0, u0=49.3, v0=38.1, fov_deg=190.0),
+        "mei_fov": Mei(
+            **base, xi=0.8, k1=-0.05, k2=0.01, p1=0.0, p2=0.0, gamma1=30.0, gamma2=31.0, u0=49.3, v0=38.1, fov_deg=190.0
+        ),
         "double_sphere": DoubleSphere(**base, fx=22.0, fy=23.0, cx=49.3, cy=38.1, xi=-0.15, alpha=0.58),
         "double_sphere_fov": DoubleSphere(**base, fx=22.0, fy=23.0, cx=49.3, cy=38.1, xi=0.2, alpha=0.4, fov_deg=200.0),
     }
@@ -89,6 +91,7 @@ def angle_deg(a, b):
 
 
 # -- properties shared by all models ---------------------------------------------------
+
 
 def test_every_model_is_covered():
     covered = {type(c).model for c in synthetic_cameras().values()} | {"ocam"}
@@ -140,7 +143,9 @@ def test_singular_centre(cams, name):
     cam = cams[name]
     px, ok = cam.project(np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 5.0]]))
     assert ok.all() and np.isfinite(px).all()
-    centre = {"Mei": lambda c: (c.u0, c.v0), "OCam": lambda c: (c.yc, c.xc)}.get(type(cam).__name__, lambda c: (c.cx, c.cy))(cam)
+    centre = {"Mei": lambda c: (c.u0, c.v0), "OCam": lambda c: (c.yc, c.xc)}.get(
+        type(cam).__name__, lambda c: (c.cx, c.cy)
+    )(cam)
     np.testing.assert_allclose(px, [centre, centre], atol=1e-9)
     ray, ok = cam.unproject(np.array(centre))
     assert ok and np.isfinite(ray).all()
@@ -188,7 +193,9 @@ def test_valid_mask(cams, name):
     assert cam.valid_mask(cam.width // 2, cam.height // 2).shape == (cam.height // 2, cam.width // 2)
     half = math.radians(getattr(cam, "fov_deg", None) or cam.max_fov_deg()) / 2 - 1e-9
     phi = np.linspace(0, 2 * np.pi, 721)[:-1]
-    edge = cam._project(np.stack([np.sin(half) * np.cos(phi), np.sin(half) * np.sin(phi), np.full_like(phi, np.cos(half))], axis=-1))[0]
+    edge = cam._project(
+        np.stack([np.sin(half) * np.cos(phi), np.sin(half) * np.sin(phi), np.full_like(phi, np.cos(half))], axis=-1)
+    )[0]
     edge = np.clip(edge, -1e4, 1e4).astype(np.float32)
     px = cam.pixel_grid().reshape(-1, 2)
     dist = np.array([cv2.pointPolygonTest(edge, (float(x), float(y)), True) for x, y in px]).reshape(m.shape)
@@ -230,11 +237,18 @@ def test_radial_fov_limits_and_validity():
         rays = np.stack([np.sin(theta), 0 * theta, np.cos(theta)], axis=-1)
         px, ok = cam.project(rays)
         assert ok.tolist() == ([True, False] if half < 90 else [True, True, True])
-        r_max = CLOSED_FORMS.get(name, lambda t: {"equisolid": 2 * np.sin(t / 2), "stereographic": 2 * np.tan(t / 2)}[name])(math.radians(half))
+        r_max = CLOSED_FORMS.get(
+            name, lambda t: {"equisolid": 2 * np.sin(t / 2), "stereographic": 2 * np.tan(t / 2)}[name]
+        )(math.radians(half))
         # pixels just inside / outside the image circle of radius fx * g(fov / 2)
         ok = cam.unproject([[cam.cx + cam.fx * r_max * 0.999, cam.cy], [cam.cx + cam.fx * r_max * 1.001, cam.cy]])[1]
         assert ok.tolist() == [True, False], name
-    for model, limit, strict in [("equidistant", 360, False), ("equisolid", 360, False), ("stereographic", 360, True), ("orthographic", 180, False)]:
+    for model, limit, strict in [
+        ("equidistant", 360, False),
+        ("equisolid", 360, False),
+        ("stereographic", 360, True),
+        ("orthographic", 180, False),
+    ]:
         cls = MODELS[model]
         assert fov_limit_deg(model) == limit
         args = dict(width=10, height=10, fx=3.0, fy=3.0, cx=4.5, cy=4.5)
@@ -254,7 +268,9 @@ def test_kannala_brandt_vs_opencv_below_90():
     np.testing.assert_allclose(px, ref[:, 0], atol=1e-7)
     # OpenCV clamps theta_d to pi/2 when undistorting
     px = px[CLOSED_FORMS["kannala_brandt"](np.arccos(rays[:, 2])) < np.pi / 2 - 1e-3]
-    und = cv2.fisheye.undistortPoints(px[:, None, :], K, np.array(cam.k), criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14))
+    und = cv2.fisheye.undistortPoints(
+        px[:, None, :], K, np.array(cam.k), criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14)
+    )
     rays_ref = np.concatenate([und[:, 0], np.ones((len(und), 1))], axis=1)
     rays_ref /= np.linalg.norm(rays_ref, axis=1, keepdims=True)
     assert angle_deg(cam.unproject(px)[0], rays_ref).max() < 1e-5
@@ -271,10 +287,13 @@ def test_kannala_brandt_beyond_90_and_monotonicity():
     with pytest.raises(CameraError, match="not monotonic"):
         KannalaBrandt(**args, k1=-0.5, fov_deg=100.0)
     KannalaBrandt(**args, k1=-0.5, fov_deg=93.0)
-    assert fov_limit_deg("kannala_brandt", k1=-0.5, k2=0, k3=0, k4=0) == pytest.approx(2 * math.degrees(math.sqrt(1 / 1.5)), abs=0.02)
+    assert fov_limit_deg("kannala_brandt", k1=-0.5, k2=0, k3=0, k4=0) == pytest.approx(
+        2 * math.degrees(math.sqrt(1 / 1.5)), abs=0.02
+    )
 
 
 # -- MEI / KITTI-360 --------------------------------------------------------------------
+
 
 def devkit_cam2image(points, fi):
     """KITTI-360 devkit kitti360scripts/helpers/project.py CameraFisheye.cam2image (no p1, p2)."""
@@ -310,7 +329,11 @@ def test_kitti360_yaml(shared_dir, rel):
         ref[k] = fs.getNode("distortion_parameters").getNode(k).real()
     for k in ("gamma1", "gamma2", "u0", "v0"):
         ref[k] = fs.getNode("projection_parameters").getNode(k).real()
-    assert (cam.width, cam.height) == (int(fs.getNode("image_width").real()), int(fs.getNode("image_height").real())) == (1400, 1400)
+    assert (
+        (cam.width, cam.height)
+        == (int(fs.getNode("image_width").real()), int(fs.getNode("image_height").real()))
+        == (1400, 1400)
+    )
     for k, v in ref.items():
         assert getattr(cam, k) == v
     assert load_camera(path) == cam
@@ -373,6 +396,7 @@ def test_mei_limits():
 
 # -- double sphere ----------------------------------------------------------------------
 
+
 def ds_paper_project(P, fx, fy, cx, cy, xi, alpha):
     """Usenko et al. 2018, eqs. 40-45."""
     x, y, z = P[:, 0], P[:, 1], P[:, 2]
@@ -426,6 +450,7 @@ def test_double_sphere_limits():
 
 
 # -- OCamCalib ----------------------------------------------------------------------
+
 
 def ocam_cam2world(m, o):
     """OCamCalib ocam_functions.cpp cam2world, literally: m = (row, col), returns its 3D point."""
@@ -518,7 +543,7 @@ def _ocam_text(size=True, invpol=None, xc=60.0, yc=80.0):
         th = np.arctan(z[1:] / rho[1:])
         coef = np.polynomial.polynomial.polyfit(th, rho[1:], 10)
         invpol = f"{len(coef)} " + " ".join(f"{c:.12e}" for c in coef)
-    sz = "\n#image size: \"height\" and \"width\"\n\n120 160\n" if size else ""
+    sz = '\n#image size: "height" and "width"\n\n120 160\n' if size else ""
     return OCAM_STANDARD.format(invpol=invpol, xc=xc, yc=yc, size=sz)
 
 
@@ -540,13 +565,16 @@ def test_ocam_reader_variants(tmp_path):
         read_ocam_calib(p, width=200, height=100)
 
 
-@pytest.mark.parametrize("text, match", [
-    (_ocam_text(invpol="5 1 2 3"), "length"),
-    (_ocam_text(invpol="3 1 two 3"), "non-number"),
-    (_ocam_text().replace("#center", "#centre"), "center"),
-    ("12 13 14\n" + _ocam_text(), "not a camera file"),
-    (_ocam_text(invpol="2 1.0 0.0"), "invpol does not invert pol"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        (_ocam_text(invpol="5 1 2 3"), "length"),
+        (_ocam_text(invpol="3 1 two 3"), "non-number"),
+        (_ocam_text().replace("#center", "#centre"), "center"),
+        ("12 13 14\n" + _ocam_text(), "not a camera file"),
+        (_ocam_text(invpol="2 1.0 0.0"), "invpol does not invert pol"),
+    ],
+)
 def test_ocam_malformed(tmp_path, text, match):
     p = tmp_path / "calib_results.txt"
     p.write_text(text)
@@ -557,8 +585,20 @@ def test_ocam_malformed(tmp_path, text, match):
 
 # -- fisheye_like and limits ------------------------------------------------------------
 
-@pytest.mark.parametrize("model, fov", [("pinhole", 120.0), ("equidistant", 185.0), ("equisolid", 230.0), ("stereographic", 200.0),
-                                        ("orthographic", 180.0), ("kannala_brandt", 220.0), ("mei", 210.0), ("double_sphere", 200.0)])
+
+@pytest.mark.parametrize(
+    "model, fov",
+    [
+        ("pinhole", 120.0),
+        ("equidistant", 185.0),
+        ("equisolid", 230.0),
+        ("stereographic", 200.0),
+        ("orthographic", 180.0),
+        ("kannala_brandt", 220.0),
+        ("mei", 210.0),
+        ("double_sphere", 200.0),
+    ],
+)
 def test_fisheye_like(model, fov):
     S = 41
     cam = fisheye_like(model, S, fov)
@@ -579,7 +619,13 @@ def test_fisheye_like_defaults_and_errors():
     assert fisheye_like("double_sphere", 20, 200.0).alpha == FISHEYE_DEFAULTS["double_sphere"]["alpha"]
     assert fisheye_like("double_sphere", 20, 200.0, xi=0.1, alpha=0.5).xi == 0.1
     assert fisheye_like("mei", 20, 200.0).xi == 1.0
-    for model, fov in [("orthographic", 181.0), ("stereographic", 360.0), ("pinhole", 180.0), ("double_sphere", 250.0), ("mei", 360.0)]:
+    for model, fov in [
+        ("orthographic", 181.0),
+        ("stereographic", 360.0),
+        ("pinhole", 180.0),
+        ("double_sphere", 250.0),
+        ("mei", 360.0),
+    ]:
         with pytest.raises(CameraError, match="fov_deg"):
             fisheye_like(model, 20, fov)
     with pytest.raises(CameraError, match="unsupported model"):
@@ -590,26 +636,168 @@ def test_fisheye_like_defaults_and_errors():
 
 # -- bad parameters -------------------------------------------------------------------
 
-@pytest.mark.parametrize("d, match", [
-    ({"model": "pinhole", "width": 10, "height": 10, "fx": -1, "fy": 1, "cx": 5, "cy": 5}, "focal lengths must be positive"),
-    ({"model": "equidistant", "width": 10, "height": 10, "fx": 1, "fy": 0, "cx": 5, "cy": 5, "fov_deg": 180}, "focal lengths must be positive"),
-    ({"model": "equidistant", "width": 10, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5, "fov_deg": 361}, "fov_deg"),
-    ({"model": "orthographic", "width": 10, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5, "fov_deg": 190}, "fov_deg"),
-    ({"model": "equidistant", "width": 10, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5}, "missing keys \\['fov_deg'\\]"),
-    ({"model": "pinhole", "width": 10, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5, "k1": 0}, "unknown keys \\['k1'\\]"),
-    ({"model": "pinhole", "width": 10.5, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5}, "width must be an integer"),
-    ({"model": "pinhole", "width": 10, "height": 10, "fx": "1", "fy": 1, "cx": 5, "cy": 5}, "fx must be a number"),
-    ({"model": "pinhole", "width": 10, "height": 10, "fx": float("nan"), "fy": 1, "cx": 5, "cy": 5}, "finite"),
-    ({"model": "mei", "width": 10, "height": 10, "xi": -0.1, "k1": 0, "k2": 0, "p1": 0, "p2": 0, "gamma1": 5, "gamma2": 5, "u0": 5, "v0": 5}, "xi must be >= 0"),
-    ({"model": "mei", "width": 10, "height": 10, "xi": 2.0, "k1": 0, "k2": 0, "p1": 0, "p2": 0, "gamma1": -5, "gamma2": 5, "u0": 5, "v0": 5}, "positive"),
-    ({"model": "mei", "width": 10, "height": 10, "xi": 2.0, "k1": 0, "k2": 0, "p1": 0, "p2": 0, "gamma1": 5, "gamma2": 5, "u0": 5, "v0": 5, "fov_deg": 250}, "fov_deg"),
-    ({"model": "double_sphere", "width": 10, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5, "xi": 1.5, "alpha": 0.5}, "xi must be in \\[-1, 1\\]"),
-    ({"model": "double_sphere", "width": 10, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5, "xi": 0.0, "alpha": 1.2}, "alpha must be in"),
-    ({"model": "ocam", "width": 10, "height": 10, "pol": [100.0], "invpol": [1.0], "xc": 5, "yc": 5, "c": 1, "d": 0, "e": 0}, "pol\\[0\\] must be negative"),
-    ({"model": "ocam", "width": 10, "height": 10, "pol": [-100.0], "invpol": [1.0], "xc": 5, "yc": 5, "c": 0, "d": 1, "e": 0}, "singular"),
-    ({"model": "ocam", "width": 10, "height": 10, "pol": -100.0, "invpol": [1.0], "xc": 5, "yc": 5, "c": 1, "d": 0, "e": 0}, "list of numbers"),
-    ({"model": "fisheye", "width": 10, "height": 10}, "unknown model 'fisheye'"),
-])
+
+@pytest.mark.parametrize(
+    "d, match",
+    [
+        (
+            {"model": "pinhole", "width": 10, "height": 10, "fx": -1, "fy": 1, "cx": 5, "cy": 5},
+            "focal lengths must be positive",
+        ),
+        (
+            {"model": "equidistant", "width": 10, "height": 10, "fx": 1, "fy": 0, "cx": 5, "cy": 5, "fov_deg": 180},
+            "focal lengths must be positive",
+        ),
+        (
+            {"model": "equidistant", "width": 10, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5, "fov_deg": 361},
+            "fov_deg",
+        ),
+        (
+            {"model": "orthographic", "width": 10, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5, "fov_deg": 190},
+            "fov_deg",
+        ),
+        (
+            {"model": "equidistant", "width": 10, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5},
+            "missing keys \\['fov_deg'\\]",
+        ),
+        (
+            {"model": "pinhole", "width": 10, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5, "k1": 0},
+            "unknown keys \\['k1'\\]",
+        ),
+        (
+            {"model": "pinhole", "width": 10.5, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5},
+            "width must be an integer",
+        ),
+        ({"model": "pinhole", "width": 10, "height": 10, "fx": "1", "fy": 1, "cx": 5, "cy": 5}, "fx must be a number"),
+        ({"model": "pinhole", "width": 10, "height": 10, "fx": float("nan"), "fy": 1, "cx": 5, "cy": 5}, "finite"),
+        (
+            {
+                "model": "mei",
+                "width": 10,
+                "height": 10,
+                "xi": -0.1,
+                "k1": 0,
+                "k2": 0,
+                "p1": 0,
+                "p2": 0,
+                "gamma1": 5,
+                "gamma2": 5,
+                "u0": 5,
+                "v0": 5,
+            },
+            "xi must be >= 0",
+        ),
+        (
+            {
+                "model": "mei",
+                "width": 10,
+                "height": 10,
+                "xi": 2.0,
+                "k1": 0,
+                "k2": 0,
+                "p1": 0,
+                "p2": 0,
+                "gamma1": -5,
+                "gamma2": 5,
+                "u0": 5,
+                "v0": 5,
+            },
+            "positive",
+        ),
+        (
+            {
+                "model": "mei",
+                "width": 10,
+                "height": 10,
+                "xi": 2.0,
+                "k1": 0,
+                "k2": 0,
+                "p1": 0,
+                "p2": 0,
+                "gamma1": 5,
+                "gamma2": 5,
+                "u0": 5,
+                "v0": 5,
+                "fov_deg": 250,
+            },
+            "fov_deg",
+        ),
+        (
+            {
+                "model": "double_sphere",
+                "width": 10,
+                "height": 10,
+                "fx": 1,
+                "fy": 1,
+                "cx": 5,
+                "cy": 5,
+                "xi": 1.5,
+                "alpha": 0.5,
+            },
+            "xi must be in \\[-1, 1\\]",
+        ),
+        (
+            {
+                "model": "double_sphere",
+                "width": 10,
+                "height": 10,
+                "fx": 1,
+                "fy": 1,
+                "cx": 5,
+                "cy": 5,
+                "xi": 0.0,
+                "alpha": 1.2,
+            },
+            "alpha must be in",
+        ),
+        (
+            {
+                "model": "ocam",
+                "width": 10,
+                "height": 10,
+                "pol": [100.0],
+                "invpol": [1.0],
+                "xc": 5,
+                "yc": 5,
+                "c": 1,
+                "d": 0,
+                "e": 0,
+            },
+            "pol\\[0\\] must be negative",
+        ),
+        (
+            {
+                "model": "ocam",
+                "width": 10,
+                "height": 10,
+                "pol": [-100.0],
+                "invpol": [1.0],
+                "xc": 5,
+                "yc": 5,
+                "c": 0,
+                "d": 1,
+                "e": 0,
+            },
+            "singular",
+        ),
+        (
+            {
+                "model": "ocam",
+                "width": 10,
+                "height": 10,
+                "pol": -100.0,
+                "invpol": [1.0],
+                "xc": 5,
+                "yc": 5,
+                "c": 1,
+                "d": 0,
+                "e": 0,
+            },
+            "list of numbers",
+        ),
+        ({"model": "fisheye", "width": 10, "height": 10}, "unknown model 'fisheye'"),
+    ],
+)
 def test_bad_parameters(d, match):
     with pytest.raises(CameraError, match=match):
         camera_from_dict(d)
@@ -621,7 +809,9 @@ def test_bad_files(tmp_path, shared_dir):
     bad_json.write_text('{"model": "pinhole", "width": 10,')
     with pytest.raises(InputError, match="not valid JSON"):
         load_camera(bad_json)
-    bad_json.write_text('{"model": "pinhole", "width": 10, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5, "skew": 0}')
+    bad_json.write_text(
+        '{"model": "pinhole", "width": 10, "height": 10, "fx": 1, "fy": 1, "cx": 5, "cy": 5, "skew": 0}'
+    )
     with pytest.raises(CameraError, match=f"{bad_json}.*unknown keys"):
         load_camera(bad_json)
     with pytest.raises(CameraError, match="cannot read"):
@@ -642,6 +832,6 @@ def test_bad_files(tmp_path, shared_dir):
     y.write_text(text.replace("xi: 2.21", "xi: -2.21"))
     with pytest.raises(CameraError, match=f"{y}.*xi must be >= 0"):
         load_camera(y)
-    y.write_text(text[len("%YAML:1.0\n"):])
+    y.write_text(text[len("%YAML:1.0\n") :])
     with pytest.raises(CameraError, match="not a camera file"):
         load_camera(y)

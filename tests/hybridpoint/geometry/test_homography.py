@@ -62,7 +62,14 @@ def test_axis_angle_closed_form():
     # a rotated pinhole camera looks theta off the axis
     assert hg.view_axis_angle_deg(K, rot_y(70.0)) == pytest.approx(70.0, abs=1e-9)
     assert hg.view_axis_angle_deg(K, rot_y(-120.0)) == pytest.approx(120.0, abs=1e-9)
-    assert [hg.difficulty_group(v) for v in (0, 29.9, 30, 59.9, 60, 95)] == ["axis<30", "axis<30", "axis 30-60", "axis 30-60", "axis>60", "axis>60"]
+    assert [hg.difficulty_group(v) for v in (0, 29.9, 30, 59.9, 60, 95)] == [
+        "axis<30",
+        "axis<30",
+        "axis 30-60",
+        "axis 30-60",
+        "axis>60",
+        "axis>60",
+    ]
 
 
 def test_identity_view_is_the_pinhole_projection():
@@ -92,7 +99,20 @@ def test_rays_behind_the_view_are_invalid():
     assert ok.tolist() == [False, True]
 
 
-@pytest.mark.parametrize("name", ["equidistant", "equisolid", "stereographic", "orthographic", "kannala_brandt", "mei", "double_sphere", "ocam", "kitti360_mei"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "equidistant",
+        "equisolid",
+        "stereographic",
+        "orthographic",
+        "kannala_brandt",
+        "mei",
+        "double_sphere",
+        "ocam",
+        "kitti360_mei",
+    ],
+)
 def test_forward_and_backward_are_inverse(name, shared_dir):
     cam = cameras(shared_dir)[name]
     cfg = hg.HomographyConfig(size=(48, 40), max_tries=2000)

@@ -40,7 +40,13 @@ def test_extract_properties(model):
     assert len(res) == 1
     r = res[0]
     kp, sc, de = r["keypoints"], r["scores"], r["descriptors"]
-    assert kp.dtype == np.float32 and de.dtype == np.float32 and kp.shape == (40, 2) and sc.shape == (40,) and de.shape == (40, 64)
+    assert (
+        kp.dtype == np.float32
+        and de.dtype == np.float32
+        and kp.shape == (40, 2)
+        and sc.shape == (40,)
+        and de.shape == (40, 64)
+    )
     assert np.all(sc[:-1] >= sc[1:])
     assert _min_chebyshev(kp) > 3
     assert kp[:, 0].min() >= 4 and kp[:, 0].max() <= 77 - 5 and kp[:, 1].min() >= 4 and kp[:, 1].max() <= 61 - 5
@@ -63,7 +69,11 @@ def test_extract_scores_are_the_heatmap(model):
 
 def test_batching_and_inputs_agree(model):
     rng = np.random.default_rng(0)
-    imgs = [(rng.random((40, 56)) * 255).astype(np.uint8), _checkerboard(33, 45), (rng.random((40, 56)) * 255).astype(np.uint8)]
+    imgs = [
+        (rng.random((40, 56)) * 255).astype(np.uint8),
+        _checkerboard(33, 45),
+        (rng.random((40, 56)) * 255).astype(np.uint8),
+    ]
     kw = dict(max_keypoints=30, nms_radius=2, threshold=0.0)
     together = model.extract(imgs, batch_size=2, **kw)
     alone = [model.extract(im, **kw)[0] for im in imgs]

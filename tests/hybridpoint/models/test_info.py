@@ -10,8 +10,8 @@ def _resnet_layers(widths, head, dim, size):
     """(cin, cout, k, out_side) of every conv of the paper topology, by hand."""
     w0, w1, w2, w3 = widths
     s = size
-    L = [(1, w0, 3, s), (w0, w0, 3, s)]                      # stem: convs 1, 2
-    L += [(w0, w0, 3, s)] * 3 + [(w0, w0, 3, s // 2)]         # stage 1: convs 3-5, pool, 6
+    L = [(1, w0, 3, s), (w0, w0, 3, s)]  # stem: convs 1, 2
+    L += [(w0, w0, 3, s)] * 3 + [(w0, w0, 3, s // 2)]  # stage 1: convs 3-5, pool, 6
     L += [(w0, w1, 3, s // 2), (w1, w1, 3, s // 2), (w0, w1, 1, s // 2)] + [(w1, w1, 3, s // 2)] * 2  # stage 2 + proj
     L += [(w1, w2, 3, s // 4), (w2, w2, 3, s // 4), (w1, w2, 1, s // 4)] + [(w2, w2, 3, s // 4)] * 2  # stage 3 + proj
     L += [(w2, w3, 3, s // 8), (w3, w3, 3, s // 8), (w2, w3, 1, s // 8)] + [(w3, w3, 3, s // 8)] * 2  # stage 4 + proj
@@ -45,7 +45,16 @@ def test_paper_macs_and_params_closed_form():
 
 def test_superpoint_matches_the_published_size():
     # SuperPoint (DeTone et al. 2018): 1.3 M parameters; convs: 1-64-64 | 64-64 | 64-128-128 | 128-128
-    enc = [(1, 64, 3, 64), (64, 64, 3, 64), (64, 64, 3, 32), (64, 64, 3, 32), (64, 128, 3, 16), (128, 128, 3, 16), (128, 128, 3, 8), (128, 128, 3, 8)]
+    enc = [
+        (1, 64, 3, 64),
+        (64, 64, 3, 64),
+        (64, 64, 3, 32),
+        (64, 64, 3, 32),
+        (64, 128, 3, 16),
+        (128, 128, 3, 16),
+        (128, 128, 3, 8),
+        (128, 128, 3, 8),
+    ]
     s = model_summary("superpoint", size=64)
     assert s["macs"]["encoder"] == _macs(enc)
     assert s["parameters"]["encoder"] == _params(enc)

@@ -17,7 +17,9 @@ def _conv_resolutions(encoder: nn.Module, size: int):
     """(kernel, in, out, output height) of every conv of the encoder, in execution order."""
     seen = []
     hooks = [
-        m.register_forward_hook(lambda mod, i, o: seen.append((mod.kernel_size[0], mod.in_channels, mod.out_channels, o.shape[-2])))
+        m.register_forward_hook(
+            lambda mod, i, o: seen.append((mod.kernel_size[0], mod.in_channels, mod.out_channels, o.shape[-2]))
+        )
         for m in encoder.modules()
         if isinstance(m, nn.Conv2d)
     ]
@@ -44,7 +46,14 @@ def test_paper_encoder_has_18_convs_pooled_after_5_10_14():
 def test_superpoint_encoder_is_vgg_with_128_channels():
     seen = _conv_resolutions(build_model("superpoint").encoder, 64)
     assert [(s[0], s[2], s[3]) for s in seen] == [
-        (3, 64, 64), (3, 64, 64), (3, 64, 32), (3, 64, 32), (3, 128, 16), (3, 128, 16), (3, 128, 8), (3, 128, 8)
+        (3, 64, 64),
+        (3, 64, 64),
+        (3, 64, 32),
+        (3, 64, 32),
+        (3, 128, 16),
+        (3, 128, 16),
+        (3, 128, 8),
+        (3, 128, 8),
     ]
 
 
@@ -60,7 +69,9 @@ def test_block_with_inner_pool_pools_its_shortcut():
     c1, bn1, c2, bn2 = block.conv1[0], block.conv1[1], block.conv2[0], block.conv2[1]
 
     def bn(t, m):
-        return (t - m.running_mean[:, None, None]) / torch.sqrt(m.running_var[:, None, None] + m.eps) * m.weight[:, None, None] + m.bias[:, None, None]
+        return (t - m.running_mean[:, None, None]) / torch.sqrt(m.running_var[:, None, None] + m.eps) * m.weight[
+            :, None, None
+        ] + m.bias[:, None, None]
 
     y = F.leaky_relu(bn(F.conv2d(x, c1.weight, padding=1), bn1), 0.01)
     y = bn(F.conv2d(F.max_pool2d(y, 2), c2.weight, padding=1), bn2)

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from hybridpoint.models.postprocess import logits_to_heatmap, nms, sample_descriptors, select_keypoints, upsample_descriptors
+from hybridpoint.models.postprocess import (
+    logits_to_heatmap,
+    nms,
+    sample_descriptors,
+    select_keypoints,
+    upsample_descriptors,
+)
 
 
 def test_heatmap_depth_to_space_matches_loop():
@@ -132,14 +138,19 @@ def _bicubic_reference(coarse: np.ndarray, x: float, y: float) -> np.ndarray:
 def test_sample_descriptors_against_reference_and_centroids():
     rng = np.random.default_rng(5)
     coarse = rng.normal(size=(2, 6, 4, 5)).astype(np.float32)
-    kps = [np.array([[0.0, 0.0], [17.2, 9.9], [39.5, 31.5], [-0.5, 12.0], [25.3, 3.5]], np.float32), np.zeros((0, 2), np.float32)]
+    kps = [
+        np.array([[0.0, 0.0], [17.2, 9.9], [39.5, 31.5], [-0.5, 12.0], [25.3, 3.5]], np.float32),
+        np.zeros((0, 2), np.float32),
+    ]
     got = sample_descriptors(torch.from_numpy(coarse), [torch.from_numpy(k) for k in kps])
     assert got[0].shape == (5, 6) and got[1].shape == (0, 6)
     for n, (x, y) in enumerate(kps[0]):
         np.testing.assert_allclose(got[0][n].numpy(), _bicubic_reference(coarse[0], float(x), float(y)), atol=1e-5)
     # at the cell centroids the sampled descriptor is the (normalised) cell descriptor
     jj, ii = np.meshgrid(np.arange(5), np.arange(4))
-    cent = torch.from_numpy(np.stack([8 * jj + 3.5, 8 * ii + 3.5], -1).reshape(1, -1, 2).astype(np.float32)).repeat(2, 1, 1)
+    cent = torch.from_numpy(np.stack([8 * jj + 3.5, 8 * ii + 3.5], -1).reshape(1, -1, 2).astype(np.float32)).repeat(
+        2, 1, 1
+    )
     at = sample_descriptors(torch.from_numpy(coarse), cent)
     ref = coarse.reshape(2, 6, -1).transpose(0, 2, 1)
     ref = ref / np.linalg.norm(ref, axis=-1, keepdims=True)
