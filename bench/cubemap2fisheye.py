@@ -111,7 +111,8 @@ def main(argv=None) -> None:
     t_dec, t_enc = io["dec"], io["enc"]
 
     print(
-        f"6 x {n}x{n} RGB faces -> {size}x{size} equidistant fisheye, cv2 threads {cv2.getNumThreads()}, median of {repeat} calls"
+        f"6 x {n}x{n} RGB faces -> {size}x{size} equidistant fisheye, "
+        f"cv2 threads {cv2.getNumThreads()}, median of {repeat} calls"
     )
     print(f"(a) ours (atlas + cached table + remap): {1 / t_a:9.1f} images/s  ({t_a * 1e3:7.2f} ms)")
     print(f"(b) naive (table rebuilt per image):     {1 / t_b:9.1f} images/s  ({t_b * 1e3:7.2f} ms)")

@@ -84,7 +84,7 @@ def main():
     print(f"device {device}, B={args.batch} K={args.views} D={args.dim} {args.size}px coverage {args.coverage}")
     print(f"loop (baseline)  {base * 1e3:8.1f} ms per forward+backward")
     for m in ("gather", "dense"):
-        t = timeit(lambda: descriptor_loss(fd, pd, pos, 0.15, method=m), fd, pd, args.reps, device)
+        t = timeit(lambda m=m: descriptor_loss(fd, pd, pos, 0.15, method=m), fd, pd, args.reps, device)
         print(f"{m:<16} {t * 1e3:8.1f} ms   {base / t:5.2f}x the loop")
 
 

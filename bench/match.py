@@ -65,7 +65,10 @@ def make_inputs(folder: Path, location: str, size: int) -> tuple[Path, Path, Pat
 
 def import_seconds(learned: bool) -> float:
     """Seconds to import what ``hybrid-match`` needs, in a fresh interpreter."""
-    mods = "import click, cv2, hybridpoint.cli.match, hybridpoint.eval.matching, hybridpoint.eval.methods, hybridpoint.eval.estimate"
+    mods = (
+        "import click, cv2, hybridpoint.cli.match, hybridpoint.eval.matching, hybridpoint.eval.methods, "
+        "hybridpoint.eval.estimate"
+    )
     if learned:
         mods += ", torch, hybridpoint.models"
     code = f"import time; t = time.perf_counter(); {mods}; print(time.perf_counter() - t)"
@@ -171,7 +174,8 @@ def main(argv=None) -> None:
     for m in med:
         med[m]["total"] = sum(med[m][s] for s in STAGES)
     print(
-        f"{args.size}x{args.size} fisheye + {args.size}x{args.size} perspective ({args.location}), seconds, median of {args.repeat}"
+        f"{args.size}x{args.size} fisheye + {args.size}x{args.size} perspective ({args.location}), "
+        f"seconds, median of {args.repeat}"
     )
     head = (
         f"{'method':<14}"

@@ -213,7 +213,8 @@ def main():
         samples = [sampler(i) for i in range(n)]
         load0 = os.getloadavg()
         print(
-            f"input: {n} fisheye PNGs {args.input_size}x{args.input_size}; K = {args.k}; stored {args.size}x{args.size}; "
+            f"input: {n} fisheye PNGs {args.input_size}x{args.input_size}; K = {args.k}; "
+            f"stored {args.size}x{args.size}; "
             f"{os.cpu_count()} CPUs, load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}"
         )
         stages = {
@@ -237,7 +238,8 @@ def main():
             return med([a / b for a, b in zip(of[k], of["decode"])])
 
         print(
-            f"decode PNGs alone        : {n / med(wall['decode']):8.1f} images/s  ({1e3 * med(wall['decode']) / n:.2f} ms/image, "
+            f"decode PNGs alone        : {n / med(wall['decode']):8.1f} images/s  "
+            f"({1e3 * med(wall['decode']) / n:.2f} ms/image, "
             f"CPU {1e3 * med(cpu['decode']) / n:.2f} ms)"
         )
         for k, label in (("sampler", "sample function alone    "), ("writer", "write shards alone       ")):
@@ -261,13 +263,17 @@ def main():
         )
         load1 = os.getloadavg()
         print(
-            f"(medians of {args.rounds} interleaved rounds; load average now {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f})"
+            f"(medians of {args.rounds} interleaved rounds; "
+            f"load average now {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f})"
         )
         t_read, nr = time_reader(tmp / "set1", args.reader_passes)
         rate = nr / t_read
         if args.consumption is None:
             used = consumption(args.k, args.size, args.batch, args.device, args.steps)
-            how = f"tiny model fwd+bwd, batch {args.batch} x (1 + {args.k}) images {args.size}x{args.size}, device {args.device}, median of {args.steps} steps"
+            how = (
+                f"tiny model fwd+bwd, batch {args.batch} x (1 + {args.k}) images {args.size}x{args.size}, "
+                f"device {args.device}, median of {args.steps} steps"
+            )
         else:
             used, how = args.consumption, "given with --consumption"
         print(f"reader (HybridDataset)   : {rate:8.1f} samples/s")

@@ -84,9 +84,12 @@ def random_labels(set_dir: Path, size: int, k: int, m: int = 256) -> Path:
 
     out = set_dir / "labels" / "bench"
     rng = np.random.default_rng(0)
+
+    def kp(*shape):
+        return np.concatenate([rng.random(shape + (2,)) * (size - 1), np.ones(shape + (1,))], -1)
+
     for e in read_index(set_dir)["shards"]:
         n = e["count"]
-        kp = lambda *shape: np.concatenate([rng.random(shape + (2,)) * (size - 1), np.ones(shape + (1,))], -1)
         write_labels(
             out / e["name"],
             "hybrid",
@@ -199,7 +202,8 @@ def main() -> None:
         peak = matmul_flops(device, args.amp and device.type == "cuda")
         results = [bench_preset(p, work / "set", labels, args, work) for p in args.presets]
     print(
-        f"{args.stage} stage, device {device} ({torch.get_num_threads()} threads), {args.size}x{args.size}, batch {args.batch_size}, "
+        f"{args.stage} stage, device {device} ({torch.get_num_threads()} threads), {args.size}x{args.size}, "
+        f"batch {args.batch_size}, "
         f"{args.steps} timed steps, matmul baseline {peak / 1e9:.1f} GFLOP/s",
         file=sys.stderr,
     )

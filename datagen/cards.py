@@ -79,7 +79,8 @@ _SUMMARY = {
     "hybrid": "Fisheye images, each with K perspective views synthesised from it by hybrid homographies "
     "(x2 ~ K H r, paper section 4), for training interest points that match across fisheye "
     "and perspective cameras.",
-    "images": "Perspective photographs resized for Homographic Adaptation (pseudo-label generation, paper section 3.3).",
+    "images": "Perspective photographs resized for Homographic Adaptation "
+    "(pseudo-label generation, paper section 3.3).",
     "shapes": "Synthetic images of geometric primitives with their interest points (junctions, corners, "
     "blob centres), for pre-training the detector (paper section 3.3).",
 }

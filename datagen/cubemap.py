@@ -292,7 +292,10 @@ def _padding_table(face_size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
         wts.append(np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], 1))
         ox, oy = atlas_origin(np.array(f), n)
         dst.append((oy - PAD + ii) * width + (ox - PAD + jj))
-        at = lambda i, j: (oy - PAD + i) * width + (ox - PAD + j)  # noqa: E731
+
+        def at(i, j, ox=ox, oy=oy):
+            return (oy - PAD + i) * width + (ox - PAD + j)
+
         for ci, cj in ((0, 0), (0, last), (last, 0), (last, last)):
             ni, nj = (1 if ci == 0 else last - 1), (1 if cj == 0 else last - 1)  # just inside
             corners.append([at(ci, cj), at(ci, nj), at(ni, cj), at(ni, nj)])
@@ -690,7 +693,8 @@ def _prepare_output(out: Path, camera: CameraModel, cfg: CubemapConfig, root: Pa
             if old.get("input") != settings["input"]:
                 diff.append("input")
             raise InputError(
-                f"{set_file}: the folder was made with other options ({', '.join(diff) or 'format'}); use an empty output folder"
+                f"{set_file}: the folder was made with other options ({', '.join(diff) or 'format'}); "
+                "use an empty output folder"
             )
     (out / "images").mkdir(parents=True, exist_ok=True)
     for d in (out, out / "images"):

@@ -55,7 +55,8 @@ def build_camera(camera_file, model: str, size: str, fov: float, params: tuple[s
 @click.option(
     "--face-names",
     default=None,
-    help="Face file names in the layout's order, comma separated (faces: F,R,B,L,U,D; opengl: posx,negx,posy,negy,posz,negz; omniscv: 1,...,6). A name without extension matches .png/.jpg/...",
+    help="Face file names in the layout's order, comma separated (faces: F,R,B,L,U,D; "
+    "opengl: posx,negx,posy,negy,posz,negz; omniscv: 1,...,6). A name without extension matches .png/.jpg/...",
 )
 @click.option(
     "--camera",
@@ -85,13 +86,15 @@ def build_camera(camera_file, model: str, size: str, fov: float, params: tuple[s
     "--orientation",
     "orientations",
     multiple=True,
-    help="Fixed YAW,PITCH,ROLL in degrees (yaw > 0 right, pitch > 0 up, roll > 0 clockwise); repeatable, one image each. Default 0,0,0.",
+    help="Fixed YAW,PITCH,ROLL in degrees (yaw > 0 right, pitch > 0 up, roll > 0 clockwise); "
+    "repeatable, one image each. Default 0,0,0.",
 )
 @click.option(
     "--max-tilt",
     type=float,
     default=None,
-    help="Random orientations: optical axis uniform over directions within this elevation of the horizon (90 = whole sphere; default 90).",
+    help="Random orientations: optical axis uniform over directions within this elevation of the horizon "
+    "(90 = whole sphere; default 90).",
 )
 @click.option(
     "--max-roll", type=float, default=None, help="Random orientations: roll uniform in [-max, max] degrees (default 0)."
@@ -161,8 +164,10 @@ def cubemap2fisheye(
     \b
     Examples:
       hybrid-datagen cubemap2fisheye data/cubemaps runs/fe --layout faces --model equidistant --fov 185 --size 640
-      hybrid-datagen cubemap2fisheye g2d/dataset runs/gta --layout g2d --model kannala_brandt --param k1=0.02 --rotations 3 --max-tilt 30 --workers 8
-      hybrid-datagen cubemap2fisheye panos/ runs/pano --layout equirect --camera camera.json --orientation 0,0,0 --orientation 90,0,0
+      hybrid-datagen cubemap2fisheye g2d/dataset runs/gta --layout g2d --model kannala_brandt --param k1=0.02 \\
+          --rotations 3 --max-tilt 30 --workers 8
+      hybrid-datagen cubemap2fisheye panos/ runs/pano --layout equirect --camera camera.json \\
+          --orientation 0,0,0 --orientation 90,0,0
     """
     from hybridpoint.config import from_file, merge
 

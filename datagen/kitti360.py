@@ -48,8 +48,9 @@ Output (OUT, which must not lie inside ROOT):
 
 - ``<cam>/train/``, ``<cam>/test/``: fisheye folders (docs/architecture.md) for
   ``sample-perspectives``: ``images/<seq>_<frame:010d>.png``, ``camera.json``,
-  ``manifest.jsonl`` (written last) with one line per image ``{"image", "id", "source", "split", "sequence", "frame", "timestamp",
-  "pose", "camera"}``; ``source`` = ``<seq>/<frame:010d>`` is the location id.
+  ``manifest.jsonl`` (written last) with one line per image ``{"image", "id", "source", "split",
+  "sequence", "frame", "timestamp", "pose", "camera"}``; ``source`` = ``<seq>/<frame:010d>`` is the
+  location id.
 - ``perspective/train/``, ``perspective/test/``: the ``image_00/data_rect`` frames of the
   same locations (``images/`` + ``manifest.jsonl``), ready for ``pack-images`` (Homographic Adaptation).
 - ``config.json`` (first: a rerun with another config is refused), ``report.json`` (last:
@@ -468,7 +469,9 @@ def choose_test(locs: list[Location], cfg: Kitti360Config, report: Report) -> di
 
 
 def place_file(src: Path, dst: Path, link: bool) -> bool:
-    """Hard-link (or copy) ``src`` to ``dst`` atomically; skip if ``dst`` exists. True if ``dst`` is a link of ``src``."""
+    """Hard-link (or copy) ``src`` to ``dst`` atomically; skip if ``dst`` exists.
+
+    True if ``dst`` is a link of ``src``."""
     if not dst.exists():
         with atomic_path(dst) as tmp:
             linked = False
@@ -550,7 +553,8 @@ def plan_folders(root: Path, cfg: Kitti360Config, cameras: dict, report: Report)
         for line in report.lines():
             print(f"kitti360: {line}", file=sys.stderr)
         raise InputError(
-            f"{root}: nothing usable remains ({len(locs)} locations selected, no fisheye image left; see the lines above)"
+            f"{root}: nothing usable remains ({len(locs)} locations selected, no fisheye image left; "
+            "see the lines above)"
         )
     if cfg.perspective:
         folders.update(_perspective_folders(root, locs, test, cfg.perspective, report))
@@ -634,7 +638,8 @@ def report_lines(result: dict) -> list[str]:
     lines = []
     for seq, st in result["sequences"].items():
         lines.append(
-            f"{seq}: {st['frames']} frames, {st['with_pose']} with pose, {st['selected']} locations selected, {st['held_out']} held out"
+            f"{seq}: {st['frames']} frames, {st['with_pose']} with pose, {st['selected']} locations selected, "
+            f"{st['held_out']} held out"
         )
     lines += _skip_lines(result["skipped"]) + result["notes"]
     lines.append("written: " + ", ".join(f"{k} {v}" for k, v in result["folders"].items()))

@@ -23,7 +23,8 @@ def merge_index_cmd(set_dir: Path, no_check_digests: bool):
 
     \b
     Example (a SLURM array of 8 slices, then the merge):
-      sbatch --array=0-7 --wrap 'hybrid-datagen sample-perspectives fe out --k 5 --shard-index $SLURM_ARRAY_TASK_ID --num-shards 8'
+      sbatch --array=0-7 \\
+          --wrap 'hybrid-datagen sample-perspectives fe out --k 5 --shard-index $SLURM_ARRAY_TASK_ID --num-shards 8'
       hybrid-datagen merge-index out
     """
     from hybridpoint.shards import merge_index

@@ -92,7 +92,8 @@ class ShapesConfig:
         if self.min_contrast < 10 or self.background_range < 0 or 2 * d + 2 * self.min_contrast > 255:
             # three colours must fit pairwise min_contrast apart, each d from the background mean
             raise InputError(
-                f"min_contrast={self.min_contrast}, background_range={self.background_range}: need 2 (min_contrast + range/2) + 2 min_contrast <= 255"
+                f"min_contrast={self.min_contrast}, background_range={self.background_range}: "
+                "need 2 (min_contrast + range/2) + 2 min_contrast <= 255"
             )
         return self
 
@@ -401,7 +402,9 @@ def _ellipses(rng, cv: _Canvas, pal: _Palette, cfg) -> np.ndarray:
         ci = np.round(c * 16).astype(int)
         ax = (int(round(a * 16)), int(round(b * 16)))
         if occ.try_add(
-            lambda m: cv2.ellipse(m, (int(ci[0]), int(ci[1])), ax, float(ang), 0, 360, 255, -1, cv2.LINE_8, 4)
+            lambda m, ci=ci, ax=ax, ang=ang: cv2.ellipse(
+                m, (int(ci[0]), int(ci[1])), ax, float(ang), 0, 360, 255, -1, cv2.LINE_8, 4
+            )
         ):
             cv.ellipse(c, (a, b), ang, pal.one())
     return np.zeros((0, 2))

@@ -252,10 +252,7 @@ def adapt_heatmaps(
         total.index_add_(0, idx, both[:, 0])
         count.index_add_(0, idx, both[:, 1])
     # the original valid region, eroded, bounds where labels may lie
-    if masks is None:
-        inside = _erode(torch.ones_like(images), cfg.border)[:, 0]
-    else:
-        inside = _erode(masks, cfg.border)[:, 0]
+    inside = _erode(torch.ones_like(images) if masks is None else masks, cfg.border)[:, 0]
     return torch.where(count > 1e-6, total / count.clamp_min(1e-6), torch.zeros_like(total)) * inside
 
 

@@ -604,7 +604,8 @@ def merge_index(set_dir: str | os.PathLike, card_writer: CardWriter | None = Non
             raise InputError(f"{path}: missing; rerun slice {i % n_slices} of {n_slices}")
         if e["count"] != stop - start or path.stat().st_size != e["bytes"]:
             raise InputError(
-                f"{path}: size or count differs from its partial index (truncated?); delete it and rerun slice {i % n_slices}"
+                f"{path}: size or count differs from its partial index (truncated?); "
+                f"delete it and rerun slice {i % n_slices}"
             )
         if check_digests and sha256_file(path) != e["sha256"]:
             raise InputError(
@@ -916,7 +917,8 @@ class ShardSet:
                 raise InputError(f"{path}: missing (listed in index.json)")
             if path.stat().st_size != entries[i]["bytes"]:
                 raise InputError(
-                    f"{path}: {path.stat().st_size} bytes, index.json says {entries[i]['bytes']} (truncated or replaced)"
+                    f"{path}: {path.stat().st_size} bytes, index.json says {entries[i]['bytes']} "
+                    "(truncated or replaced)"
                 )
             if digests == "eager":
                 self._verify(i)

@@ -21,6 +21,7 @@ batch and reproduces the uninterrupted run's losses.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -657,43 +658,41 @@ def _save(run: TrainRun, sampler: EpochBatchSampler) -> None:
 def _loop(run: TrainRun, loader, sampler, metrics: MetricsLog, stop_at: int) -> None:
     from tqdm import tqdm
 
-    ids_file = None
-    if run.cfg.log_sample_ids:
-        ids_file = open(run.run_dir / f"samples.rank{run.dist.rank}.jsonl", "a", encoding="utf-8")
-    bar = tqdm(
-        total=run.cfg.steps,
-        initial=run.step,
-        desc=f"train {run.cfg.stage}",
-        unit="step",
-        file=sys.stderr,
-        disable=None if run.dist.main else True,
-    )
-    sums, n, wait, t0 = {}, 0, 0.0, time.perf_counter()
-    it = iter(loader)
-    try:
-        while run.step < stop_at:
-            tw = time.perf_counter()
-            batch = next(it)
-            wait += time.perf_counter() - tw
-            if ids_file is not None:
-                ids_file.write(json.dumps({"step": run.step + 1, "ids": batch["sample_id"].tolist()}) + "\n")
-            lr = run.opt.param_groups[0]["lr"]
-            vals = _train_step(run, batch)
-            run.step += 1
-            bar.update(1)
-            for k, v in vals.items():
-                sums[k] = sums.get(k, 0.0) + v
-            n += 1
-            if run.step % run.cfg.log_every == 0 or run.step == stop_at:
-                metrics.write(_log_row(run, sums, n, wait, time.perf_counter() - t0, lr))
-                bar.set_postfix(loss=f"{sums['loss'] / n:.4g}")
-                sums, n, wait, t0 = {}, 0, 0.0, time.perf_counter()
-            if run.step % run.cfg.checkpoint_every == 0 or run.step == stop_at:
-                _save(run, sampler)
-    finally:
-        bar.close()
-        if ids_file is not None:
-            ids_file.close()
+    ids_path = run.run_dir / f"samples.rank{run.dist.rank}.jsonl"
+    # the sample-id log stays open for the whole loop (one line per step); None when not logging
+    with open(ids_path, "a", encoding="utf-8") if run.cfg.log_sample_ids else contextlib.nullcontext() as ids_file:
+        bar = tqdm(
+            total=run.cfg.steps,
+            initial=run.step,
+            desc=f"train {run.cfg.stage}",
+            unit="step",
+            file=sys.stderr,
+            disable=None if run.dist.main else True,
+        )
+        sums, n, wait, t0 = {}, 0, 0.0, time.perf_counter()
+        it = iter(loader)
+        try:
+            while run.step < stop_at:
+                tw = time.perf_counter()
+                batch = next(it)
+                wait += time.perf_counter() - tw
+                if ids_file is not None:
+                    ids_file.write(json.dumps({"step": run.step + 1, "ids": batch["sample_id"].tolist()}) + "\n")
+                lr = run.opt.param_groups[0]["lr"]
+                vals = _train_step(run, batch)
+                run.step += 1
+                bar.update(1)
+                for k, v in vals.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                n += 1
+                if run.step % run.cfg.log_every == 0 or run.step == stop_at:
+                    metrics.write(_log_row(run, sums, n, wait, time.perf_counter() - t0, lr))
+                    bar.set_postfix(loss=f"{sums['loss'] / n:.4g}")
+                    sums, n, wait, t0 = {}, 0, 0.0, time.perf_counter()
+                if run.step % run.cfg.checkpoint_every == 0 or run.step == stop_at:
+                    _save(run, sampler)
+        finally:
+            bar.close()
 
 
 def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, stop_at: int | None = None) -> Path:

@@ -349,12 +349,12 @@ class Archive:
         if path.suffix == ".deb":
             members = _ar_members(path.read_bytes())
             data = next(v for k, v in members.items() if k.startswith("data.tar"))
-            self._tar = tarfile.open(fileobj=io.BytesIO(data))
+            self._tar = tarfile.open(fileobj=io.BytesIO(data))  # noqa: SIM115  read by read(), lives with self
             self._zip = None
         elif zipfile.is_zipfile(path):
             self._zip, self._tar = zipfile.ZipFile(path), None
         else:
-            self._tar, self._zip = tarfile.open(path), None
+            self._tar, self._zip = tarfile.open(path), None  # noqa: SIM115  read by read(), lives with self
 
     def read(self, member: str) -> bytes:
         try:
@@ -560,7 +560,8 @@ def write_index(out: Path) -> None:
         out / "sources.json",
         [
             {
-                "name": f"{m['title']} ({m['registry']} package {m['package']} {m['version']}, {m['licence_file'].rsplit('/', 1)[0]}/)",
+                "name": f"{m['title']} ({m['registry']} package {m['package']} {m['version']}, "
+                f"{m['licence_file'].rsplit('/', 1)[0]}/)",
                 "licence": f"{m['licence']}, {m['author']}",
                 "url": m["url"],
             }
@@ -611,7 +612,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{s['name']:28s} {s['title']} (equirect, Apache-2.0 per package)" for s in SCENES if s["optional"]
         )
         + "\n\nExample:\n  python -m pipelines.fetch_panoramas runs/panoramas\n"
-        "  hybrid-datagen cubemap2fisheye runs/panoramas runs/fe_extra --layout faces --model equidistant --fov 185 --size 640\n"
+        "  hybrid-datagen cubemap2fisheye runs/panoramas runs/fe_extra --layout faces --model equidistant "
+        "--fov 185 --size 640\n"
         "\nExit codes: 0 done, 2 a package could not be fetched, 3 a file failed its sha256 or seam check.",
     )
     p.add_argument("out", metavar="OUT", type=Path, help="output folder (created; finished scenes are skipped)")

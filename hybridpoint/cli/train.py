@@ -243,7 +243,8 @@ def calibrate_cmd(checkpoint, shards, out, thresholds, limit, min_correct_vs_sif
 
     \b
     Example:
-      hybrid-train calibrate runs/ft/checkpoint.pt --shards runs/h-val-equi190 --shards runs/h-val-mei --out runs/ft/calibrated.pt
+      hybrid-train calibrate runs/ft/checkpoint.pt --shards runs/h-val-equi190 --shards runs/h-val-mei \\
+          --out runs/ft/calibrated.pt
     """
     from ..finetune import DEFAULT_THRESHOLDS, calibrate_threshold
     from ..io import InputError

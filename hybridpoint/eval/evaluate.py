@@ -106,7 +106,8 @@ class FeatureCache:
         return self.dir / f"chunk-{c:05d}.npz"
 
     def get(self, c: int, images: list[np.ndarray], fisheye: list[bool] | None = None) -> list[Features]:
-        """Features of ``images`` (in chunk order; ``fisheye`` flags the fisheye images), from the file or extracted and saved."""
+        """Features of ``images`` (in chunk order; ``fisheye`` flags the fisheye images),
+        from the file or extracted and saved."""
         p = self.path(c)
         if p.is_file():
             with np.load(p) as z:

@@ -149,7 +149,8 @@ def match_images(
     img2 = read_image(perspective, grayscale=True)
     if img1.shape != (camera.height, camera.width):
         raise InputError(
-            f"{fisheye}: image is {img1.shape[1]}x{img1.shape[0]}, the camera {camera_path} is {camera.width}x{camera.height}"
+            f"{fisheye}: image is {img1.shape[1]}x{img1.shape[0]}, "
+            f"the camera {camera_path} is {camera.width}x{camera.height}"
         )
     clock.lap("read")
     method = build_method(specs[0])

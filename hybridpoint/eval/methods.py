@@ -331,7 +331,8 @@ class LightGlueExtractor(Method):
         self.name = name
         if importlib.util.find_spec("lightglue") is None:
             raise InputError(
-                f"method {name}: the optional package 'lightglue' is not installed (pip install it yourself to use {name})"
+                f"method {name}: the optional package 'lightglue' is not installed "
+                f"(pip install it yourself to use {name})"
             )
         import lightglue
 

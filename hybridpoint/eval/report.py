@@ -50,7 +50,8 @@ def render_report(results: dict) -> str:
     out = [
         "# Evaluation report",
         "",
-        f"Set: `{cfg['set']}` ({cfg['set_kind']}, {cfg['samples']} fisheye images, index sha256 `{cfg['set_index_sha256'][:16]}`).",
+        f"Set: `{cfg['set']}` ({cfg['set_kind']}, {cfg['samples']} fisheye images, "
+        f"index sha256 `{cfg['set_index_sha256'][:16]}`).",
         *(
             [
                 f"Images as stored in the set: fisheye {cfg['fisheye_size'][0]}x{cfg['fisheye_size'][1]}, perspective "
@@ -59,7 +60,8 @@ def render_report(results: dict) -> str:
             if cfg.get("fisheye_size")
             else []
         ),
-        f"Keypoint budget: top {cfg['max_fisheye']} fisheye / {cfg['max_perspective']} perspective keypoints in the shared region; "
+        f"Keypoint budget: top {cfg['max_fisheye']} fisheye / {cfg['max_perspective']} perspective keypoints "
+        "in the shared region; "
         f"mutual nearest-neighbour matching; eps in perspective pixels: {', '.join(format_eps(x) for x in eps)}. "
         "Definitions: docs/evaluation.md.",
         "",

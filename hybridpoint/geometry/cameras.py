@@ -110,7 +110,8 @@ class CameraModel(abc.ABC):
     def _resized_params(self, sx: float, sy: float) -> dict:
         """Parameters (without width/height) for the image resized by (sx, sy)."""
 
-    def _validate(self) -> None:
+    # optional hook: subclasses with parameter constraints override it (called by __post_init__)
+    def _validate(self) -> None:  # noqa: B027  intentionally empty, not abstract
         pass
 
     @classmethod
@@ -1042,7 +1043,8 @@ def read_ocam_calib(path: str | Path, width: int | None = None, height: int | No
         fh, fw = int(sz[0]), int(sz[1])
         if (width is not None and width != fw) or (height is not None and height != fh):
             raise CameraError(
-                f"{path}: the file's image size is {fw}x{fh}, not {width}x{height} (use camera.resized for another size)"
+                f"{path}: the file's image size is {fw}x{fh}, not {width}x{height} "
+                "(use camera.resized for another size)"
             )
         width, height = fw, fh
     if width is None or height is None:

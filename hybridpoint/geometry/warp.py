@@ -53,7 +53,8 @@ def render_perspective(
     """
     if fisheye_image.shape[:2] != (camera.height, camera.width):
         raise ValueError(
-            f"fisheye image is {fisheye_image.shape[1]}x{fisheye_image.shape[0]}, camera is {camera.width}x{camera.height}"
+            f"fisheye image is {fisheye_image.shape[1]}x{fisheye_image.shape[0]}, "
+            f"camera is {camera.width}x{camera.height}"
         )
     mx, my, valid = perspective_maps(camera, K, H, size, margin_px)
     return remap(fisheye_image, mx, my, valid)

@@ -178,7 +178,8 @@ class HybridPoint(nn.Module):
         missing, unexpected = _state_mismatch(net, state)
         if missing or unexpected:
             raise InputError(
-                f"{path}: weights do not match the model config (missing {missing[:3]}{'...' if len(missing) > 3 else ''}, "
+                f"{path}: weights do not match the model config "
+                f"(missing {missing[:3]}{'...' if len(missing) > 3 else ''}, "
                 f"unexpected {unexpected[:3]}{'...' if len(unexpected) > 3 else ''})"
             )
         try:
@@ -253,9 +254,10 @@ class HybridPoint(nn.Module):
         Both are pure speed-ups of the same function (equal up to float rounding, ~1e-7 on
         the outputs): on CPU the 640x640 forward of ``tiny`` is ~2.4x faster (channels-last
         oneDNN convolutions for the narrow full-resolution layers; no separate batch-norm
-        passes, a fifth of its time), ``small`` ~1.6x, ``paper`` ~1.1x (compute-bound). The copy is rebuilt whenever a weight or
-        buffer of ``self.net`` changes (its storage, version counter or device), so
-        training between calls, ``load_state_dict`` or ``.to(device)`` are seen.
+        passes, a fifth of its time), ``small`` ~1.6x, ``paper`` ~1.1x (compute-bound).
+        The copy is rebuilt whenever a weight or buffer of ``self.net`` changes (its
+        storage, version counter or device), so training between calls,
+        ``load_state_dict`` or ``.to(device)`` are seen.
         """
         tensors = [*self.net.parameters(), *self.net.buffers()]
         key = tuple((t.data_ptr(), _version(t), str(t.device)) for t in tensors)

@@ -76,7 +76,8 @@ def format_summary(summary: dict) -> str:
     p, f = summary["parameters"], summary["flops"]
     s = summary["size"]
     lines = [
-        f"model {summary['preset'] or '(custom)'}: {p['total'] / 1e6:.3f} M parameters, {f['total'] / 1e9:.2f} GFLOPs per {s}x{s} image"
+        f"model {summary['preset'] or '(custom)'}: {p['total'] / 1e6:.3f} M parameters, "
+        f"{f['total'] / 1e9:.2f} GFLOPs per {s}x{s} image"
     ]
     for name, letter in NETWORKS.items():
         lines.append(f"  {letter} {name:<10} {p[name] / 1e6:8.3f} M params  {f[name] / 1e9:8.2f} GFLOPs")

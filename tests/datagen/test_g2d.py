@@ -86,7 +86,8 @@ def make_g2d_tree(root: Path, locations: list[dict], seed: int = 0) -> dict:
         noise = rng.uniform(-0.3, 0.3, 3)  # degrees, below the tolerance
         name = f"{idx}.jpg" if idx % 2 else str(idx)  # both spellings of <img>
         rows.append(
-            f"{name} {pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f} {pitch + noise[0]:.4f} {noise[1]:.4f} {(yaw + noise[2]) % 360:.4f}"
+            f"{name} {pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f} "
+            f"{pitch + noise[0]:.4f} {noise[1]:.4f} {(yaw + noise[2]) % 360:.4f}"
         )
         where.setdefault((li, face), []).append(path.resolve())
     (ds / "6dpose_list.txt").write_text("\n".join(rows) + "\n")

@@ -279,11 +279,14 @@ def _toml(tmp_path, text: str):
 
 def test_label_set_refuses_shapes_sets(tmp_path, checkpoint):
     set_dir = tmp_path / "shapes"
-    sample = lambda i: {
-        "image": np.zeros((16, 16), np.uint8),
-        "keypoints": np.zeros((1, 2), np.float32),
-        "source/id": str(i),
-    }
+
+    def sample(i):
+        return {
+            "image": np.zeros((16, 16), np.uint8),
+            "keypoints": np.zeros((1, 2), np.float32),
+            "source/id": str(i),
+        }
+
     generate_set(set_dir, "shapes", 2, sample, {"t": 0}, samples_per_shard=2)
     with pytest.raises(InputError, match="shapes"):
         label_set(checkpoint, set_dir, tmp_path / "l", AdaptationConfig())

@@ -63,7 +63,10 @@ def test_bad_arrays_leave_nothing_behind(tmp_path):
 
 def test_a_mismatched_source_sha256_is_refused(tmp_path):
     set_dir = tmp_path / "set"
-    sample = lambda i: {"image": np.full((16, 16), i, np.uint8), "source/id": f"s{i}"}
+
+    def sample(i):
+        return {"image": np.full((16, 16), i, np.uint8), "source/id": f"s{i}"}
+
     generate_set(set_dir, "images", 4, sample, {"t": 1}, samples_per_shard=2)
     entries = read_index(set_dir)["shards"]
     labels = tmp_path / "set" / "labels" / "l"

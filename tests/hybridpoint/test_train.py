@@ -335,10 +335,13 @@ def test_the_paper_chain_train_label_train(shapes_set, hybrid_set, tmp_path):
 
     det0 = train(config([shapes_set], steps=2), tmp_path / "det0")
     images = tmp_path / "images"
-    photo = lambda i: {
-        "image": cv2.GaussianBlur(np.random.default_rng(i).integers(0, 255, (32, 32), dtype=np.uint8), (0, 0), 1.0),
-        "source/id": f"p{i}",
-    }
+
+    def photo(i):
+        return {
+            "image": cv2.GaussianBlur(np.random.default_rng(i).integers(0, 255, (32, 32), dtype=np.uint8), (0, 0), 1.0),
+            "source/id": f"p{i}",
+        }
+
     generate_set(images, "images", 4, photo, {"t": "photos"}, samples_per_shard=2)
     labels = label_set(
         det0,

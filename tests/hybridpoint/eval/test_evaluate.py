@@ -131,8 +131,8 @@ def test_evaluate_synthetic(synthetic_set, tiny_checkpoint, tmp_path):
     report = (out / "report.md").read_text()
     sift = res["methods"]["sift"]["all"]
     assert (
-        f"| sift | {sift['mms@3']:.3f} | {sift['mms@5']:.3f} | {sift['matches']:.1f} | {sift['rep@3']:.3f} | {sift['rep@5']:.3f} |"
-        in report
+        f"| sift | {sift['mms@3']:.3f} | {sift['mms@5']:.3f} | {sift['matches']:.1f} | "
+        f"{sift['rep@3']:.3f} | {sift['rep@5']:.3f} |" in report
     )
     assert "## Set group `near` (source/group)" in report and "degrees off the fisheye axis" in report
     figs = sorted((out / "figures").glob("*.png"))

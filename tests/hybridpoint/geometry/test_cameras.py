@@ -238,7 +238,7 @@ def test_radial_fov_limits_and_validity():
         px, ok = cam.project(rays)
         assert ok.tolist() == ([True, False] if half < 90 else [True, True, True])
         r_max = CLOSED_FORMS.get(
-            name, lambda t: {"equisolid": 2 * np.sin(t / 2), "stereographic": 2 * np.tan(t / 2)}[name]
+            name, lambda t, name=name: {"equisolid": 2 * np.sin(t / 2), "stereographic": 2 * np.tan(t / 2)}[name]
         )(math.radians(half))
         # pixels just inside / outside the image circle of radius fx * g(fov / 2)
         ok = cam.unproject([[cam.cx + cam.fx * r_max * 0.999, cam.cy], [cam.cx + cam.fx * r_max * 1.001, cam.cy]])[1]
@@ -532,7 +532,7 @@ OCAM_STANDARD = """#polynomial coefficients for the DIRECT mapping function (oca
 #affine parameters "c", "d", "e"
 
 1.0 0.0 0.0
-{size}"""
+{size}"""  # noqa: E501  the OCamCalib calib_results.txt header, verbatim
 
 
 def _ocam_text(size=True, invpol=None, xc=60.0, yc=80.0):

@@ -135,7 +135,6 @@ def test_forward_and_backward_are_inverse(name, shared_dir):
 def test_sign_convention_rays_point_along():
     # a view looking 100 degrees off-axis in a 230-degree fisheye: H = R_y(100) must give
     # rays at 100 degrees (the sign of H matters: -H would give rays at 80 degrees behind)
-    cam = fisheye_like("equidistant", 300, 230.0)
     K = hg.perspective_K(40.0, (32, 32))
     H = rot_y(-100.0)  # x2 ~ K R r with R = R_persp_from_fisheye
     r = hg.perspective_rays(np.array([[15.5, 15.5]]), K, H)[0]

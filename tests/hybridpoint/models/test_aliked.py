@@ -87,7 +87,7 @@ def test_refine_equals_bruteforce_soft_argmax():
         ax, ay = ex - x0, ey - y0
         sc = score.numpy()
 
-        def at(r, c):
+        def at(r, c, sc=sc):
             return sc[r, c] if 0 <= r < 30 and 0 <= c < 40 else 0.0
 
         bil = (
@@ -166,7 +166,7 @@ def test_fisheye_upsampling_maps_keypoints_back():
 
 
 def test_variants_table():
-    for name, (c1, c2, c3, c4, dim, k, m) in VARIANTS.items():
+    for name, (_c1, _c2, _c3, c4, dim, _k, m) in VARIANTS.items():
         net = AlikedNet(name)
         assert net.descriptor_dim == dim and net.desc_head.n_pos == m
         assert net.block4.conv1.regular_conv.out_channels == c4
