@@ -15,7 +15,7 @@ DEMO_OUT ?= runs/demo
 .PHONY: venv test lint demo bench learned clean help
 
 help:
-	@echo "make demo   - run the demo pipeline on built-in data (outputs in $(DEMO_OUT)/)"
+	@echo "make demo   - the demo on built-in data: data generation, the shipped model vs the baselines, a short fine-tuning run ($(DEMO_OUT)/, about 5 min)"
 	@echo "make test   - check formatting and lint (ruff), then run the test suite"
 	@echo "make lint   - apply ruff format and ruff check --fix"
 	@echo "make bench  - run the benchmarks in bench/"

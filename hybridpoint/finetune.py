@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from .geometry.warp import down_coords, up_coords, upsample
-from .io import InputError, atomic_path, write_json_atomic
+from .io import InputError, atomic_path, truncate_metrics, write_json_atomic
 from .models.hybrid_aliked import InferenceConfig
 from .models.inference import CHECKPOINT_FORMAT
 
@@ -266,6 +266,7 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, pro
         start = int(ck["step"])
     write_json_atomic(out_dir / "config.json", {**to_dict(cfg), "init_resolved": init})
     bar = tqdm(total=cfg.steps, initial=start, desc="finetune", unit="step", disable=not progress)
+    truncate_metrics(out_dir / "metrics.jsonl", start)  # rows logged after the checkpoint we resume from
     log = (out_dir / "metrics.jsonl").open("a")
     t0 = time.time()
     acc: dict[str, float] = {}

@@ -37,7 +37,7 @@ import torch.nn as nn
 
 from .augment import AugmentConfig, augment
 from .config import to_dict
-from .io import InputError, atomic_path, write_json_atomic
+from .io import InputError, atomic_path, truncate_metrics, write_json_atomic
 from .losses import LossConfig
 
 STAGES = ("detector", "joint")
@@ -523,7 +523,7 @@ class MetricsLog:
         self.enabled, self.writer = enabled, None
         if not enabled:
             return
-        _truncate_metrics(self.path, resume_step)
+        truncate_metrics(self.path, resume_step)
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
@@ -547,17 +547,6 @@ class MetricsLog:
     def close(self):
         if self.writer is not None:
             self.writer.close()
-
-
-def _truncate_metrics(path: Path, keep_until: int) -> None:
-    """Drop rows after step ``keep_until`` (written by a run that died after its last checkpoint)."""
-    if not path.exists():
-        return
-    rows = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip()]
-    kept = [ln for ln in rows if json.loads(ln)["step"] <= keep_until]
-    if len(kept) != len(rows) or keep_until == 0:
-        with atomic_path(path) as tmp:
-            tmp.write_text("".join(ln + "\n" for ln in kept) if keep_until else "", encoding="utf-8")
 
 
 # -- the loop -----------------------------------------------------------------------------------

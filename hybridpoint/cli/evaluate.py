@@ -85,7 +85,7 @@ def evaluate_cmd(
     \b
     Example:
       hybrid-eval runs/hybrid-test --methods ours,sift,aliked-n16,disk --out runs/eval      # ours = the shipped model
-      hybrid-eval runs/hybrid-test --methods ours,sift,orb,akaze,brisk --checkpoint runs/demo/joint/checkpoint.pt \\
+      hybrid-eval runs/hybrid-test --methods ours,sift,orb,akaze,brisk --checkpoint runs/demo/finetune/checkpoint.pt \\
           --out runs/eval
       hybrid-eval runs/pairs --methods ours=runs/a.pt,superpoint-persp=runs/sp.pt,sift --out runs/eval-real
     """

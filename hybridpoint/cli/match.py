@@ -81,8 +81,8 @@ def match_cmd(
     Example:
       hybrid-match data/examples/fisheye.png data/examples/perspective.png --camera data/examples/camera.json \\
           --out runs/match
-      hybrid-match fe.png persp.png --camera camera.json --checkpoint runs/demo/joint/checkpoint.pt --out runs/match
-      hybrid-match fe.png persp.png --camera calib_results.txt --checkpoint runs/demo/joint/checkpoint.pt \\
+      hybrid-match fe.png persp.png --camera camera.json --checkpoint runs/demo/finetune/checkpoint.pt --out runs/match
+      hybrid-match fe.png persp.png --camera calib_results.txt --checkpoint runs/demo/finetune/checkpoint.pt \\
           --perspective-K 500,500,319.5,239.5 --estimate --model rotation --out runs/match
     """
     from ..eval.estimate import EstimateConfig

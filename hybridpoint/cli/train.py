@@ -259,6 +259,31 @@ def calibrate_cmd(checkpoint, shards, out, thresholds, limit, min_correct_vs_sif
     click.echo(json.dumps(res, indent=1))
 
 
+@cli.command("plot", context_settings=CONTEXT)
+@click.argument("runs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="PNG to write.")
+@click.option("--keys", default=None, help="Comma list of metrics.jsonl columns (default: every loss column).")
+@click.option(
+    "--smooth", type=int, default=0, show_default=True, help="Also draw the moving average over this many rows."
+)
+def plot_cmd(runs, out, keys, smooth):
+    """Draw the training curves of one or more runs (their metrics.jsonl) as a PNG:
+    one panel per quantity, one line per run.
+
+    \b
+    Example:
+      hybrid-train plot runs/demo/finetune --smooth 5 --out runs/demo/finetune/loss.png
+      hybrid-train plot runs/a runs/b --keys loss,desc --out runs/compare.png
+    """
+    from ..io import InputError
+    from ..plots import plot_metrics
+
+    ks = [k.strip() for k in keys.split(",") if k.strip()] if keys else None
+    if smooth < 0:
+        raise InputError(f"--smooth: expected a non-negative window, got {smooth}")
+    click.echo(str(plot_metrics(list(runs), out, ks, smooth)))
+
+
 @cli.command("model-info", context_settings=CONTEXT)
 @click.option("--preset", "presets", multiple=True, help="Preset(s) to describe (default: all).")
 @click.option("--size", type=int, default=320, show_default=True, help="Square image size for the FLOP count.")
