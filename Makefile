@@ -48,7 +48,7 @@ demo: $(STAMP)
 	$(PY) -m pipelines.demo --out $(DEMO_OUT)
 
 bench: $(STAMP)
-	for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	$(PY) bench/run.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -25,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from _ratio import report  # bench/_ratio.py: the line make bench collects
 
 from hybridpoint.adaptation import AdaptationConfig, homographies_for, label_set, pixel_homography
 from hybridpoint.config import merge
@@ -130,6 +131,7 @@ def main() -> None:
     print(f"one by one (cv2.warpPerspective, 1 view per forward): {base:8.3f} images/s")
     print(f"detector forwards alone (N views, chunks of {chunk}):    {fwd:8.3f} images/s")
     print(f"speed-up over one by one: {batched / base:.2f}x")
+    report("adaptation", batched / base, "batched label_set images/s over one view per forward")
 
 
 if __name__ == "__main__":

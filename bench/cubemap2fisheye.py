@@ -21,6 +21,7 @@ import time
 
 import cv2
 import numpy as np
+from _ratio import report  # bench/_ratio.py: the line make bench collects
 
 from datagen import cubemap as cm
 from hybridpoint.geometry.cameras import fisheye_like
@@ -120,6 +121,8 @@ def main(argv=None) -> None:
     print(f"(d) random orientation (table per image):{1 / t_d:9.1f} images/s  ({t_d * 1e3:7.2f} ms)")
     print(f"    PNG decode of 6 faces {t_dec * 1e3:.2f} ms, PNG encode of the fisheye image {t_enc * 1e3:.2f} ms")
     print(f"ratio (a)/(c) time per image: {t_a / t_c:.2f} (goal <= 1.5); (b)/(a): {t_b / t_a:.1f}x slower")
+    report("cubemap2fisheye", t_a / t_c, "time per image, ours over bare cv2.remap (fixed orientation)", "<= 1.5")
+    report("cubemap2fisheye-random", t_d / t_c, "time per image, new orientation per image over bare cv2.remap")
 
 
 if __name__ == "__main__":

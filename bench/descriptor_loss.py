@@ -17,6 +17,7 @@ import time
 
 import torch
 import torch.nn.functional as F
+from _ratio import report  # bench/_ratio.py: the line make bench collects
 
 from hybridpoint.losses import descriptor_loss
 
@@ -86,6 +87,8 @@ def main():
     for m in ("gather", "dense"):
         t = timeit(lambda m=m: descriptor_loss(fd, pd, pos, 0.15, method=m), fd, pd, args.reps, device)
         print(f"{m:<16} {t * 1e3:8.1f} ms   {base / t:5.2f}x the loop")
+        if m == "gather":
+            report("descriptor-loss", base / t, "per-view loop time over the batched (gather) InfoNCE")
 
 
 if __name__ == "__main__":

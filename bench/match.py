@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _ratio import report  # bench/_ratio.py: the line make bench collects
 
 REPO = Path(__file__).resolve().parents[1]
 STAGES = ("import", "load", "read", "extract", "match", "estimate", "figure", "write")
@@ -193,6 +194,10 @@ def main(argv=None) -> None:
         kp, nm, ni = counts[m]
         print(row + f"  {ratio:<22}  {kp[0]:>4}/{kp[1]:<4}  {nm:>7}  {ni:>7}")
     print(f"end: {load_line()}")
+    for m in methods:
+        if m != "sift":
+            name = Path(m.split(":", 1)[-1]).stem
+            report(f"match-{name}", med[m]["total"] / base, f"hybrid-match stages, {name} time over SIFT's")
 
 
 if __name__ == "__main__":

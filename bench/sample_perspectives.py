@@ -42,6 +42,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from _ratio import report  # bench/_ratio.py: the line make bench collects
 
 from datagen.perspectives import PerspectivesConfig, make_hybrid_set
 from hybridpoint.geometry.cameras import fisheye_like, save_camera
@@ -279,6 +280,13 @@ def main():
         print(f"reader (HybridDataset)   : {rate:8.1f} samples/s")
         print(f"training consumes        : {used:8.1f} samples/s ({how})")
         print(f"reader / consumption     : {rate / used:8.1f}x  (goal >= 20)")
+        report(
+            "sample-perspectives",
+            ratio("workers1", wall),
+            f"generation time over PNG decode time, {args.input_size} px inputs, 1 worker",
+            "<= 2",
+        )
+        report("shard-reader", rate / used, "reader samples/s over a training step's consumption", ">= 20")
 
 
 if __name__ == "__main__":

@@ -14,6 +14,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from _ratio import report  # bench/_ratio.py: the line make bench collects
+
 from datagen.shapes import ShapesConfig, make_shapes_set
 
 
@@ -39,6 +41,7 @@ def main() -> None:
     print(f"  1 worker : {r1:8.1f} images/s")
     print(f"  2 workers: {r2:8.1f} images/s")
     print(f"  ratio 2/1: {r2 / r1:.2f}x   (same bytes: {same})")
+    report("synthetic-shapes", r2 / r1, f"images/s with 2 workers over 1 (same bytes: {same})")
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _ratio import report  # bench/_ratio.py: the line make bench collects
 
 from hybridpoint.config import merge
 from hybridpoint.models.info import model_summary
@@ -218,6 +219,8 @@ def main() -> None:
         )
     if args.json:
         args.json.write_text(json.dumps({"matmul_flop_per_s": peak, "results": results}, indent=2))
+    for r in results:
+        report(f"train-step-{r['preset']}", r["mfu"], "model FLOP/s over a plain matmul's FLOP/s (MFU)")
 
 
 if __name__ == "__main__":
