@@ -24,6 +24,7 @@ import numpy as np
 from _ratio import report  # bench/_ratio.py: the line make bench collects
 
 from datagen import cubemap as cm
+from datagen import remap
 from hybridpoint.geometry.cameras import fisheye_like
 
 
@@ -80,7 +81,7 @@ def main(argv=None) -> None:
 
     def naive():
         cm.camera_rays.cache_clear()
-        cm._cached_table.cache_clear()
+        remap._cached_table.cache_clear()
         return cm.convert(env, cam, R)
 
     atlas = cm.cube_atlas(faces)

@@ -36,11 +36,12 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridpoint.io import InputError
+from hybridpoint.io import InputError, read_image
+
+from .faces import FACE_AXES, FACES, Location
 
 POSE_FILE = "6dpose_list.txt"
 IMAGES_DIR = "images"
-_FACES = "FRBLUD"
 #: Our camera frame in the GTA camera frame (columns: our x, y, z).
 M_GTA_FROM_CAM = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
 
@@ -104,12 +105,10 @@ def face_transform(P: np.ndarray) -> tuple[str, tuple[int, int, int, int]]:
     Canonical face texel coordinates (u, v) (right, down, centred) are seen in the
     capture at (a, b) = (a00 u + a01 v, a10 u + a11 v).
     """
-    from .cubemap import FACE_AXES
-
     f = next(i for i in range(6) if np.allclose(FACE_AXES[i][0], P[:, 2]))
     right, down = FACE_AXES[f][1], FACE_AXES[f][2]
     a = (P[:, 0] @ right, P[:, 0] @ down, P[:, 1] @ right, P[:, 1] @ down)
-    return _FACES[f], tuple(int(round(x)) for x in a)
+    return FACES[f], tuple(int(round(x)) for x in a)
 
 
 def _resolve_image(root: Path, name: str) -> Path:
@@ -198,17 +197,15 @@ def _location(group: list[Capture], pose_file: Path, cfg: G2DConfig) -> G2DLocat
         if face in faces:
             raise InputError(f"{where}: face {face} appears twice ({faces[face][0].image.name}, {cap.image.name})")
         faces[face] = (cap, tr)
-    missing = [f for f in _FACES if f not in faces]
+    missing = [f for f in FACES if f not in faces]
     if missing:
-        have = ", ".join(f"{f}={faces[f][0].image.name}" for f in _FACES if f in faces)
+        have = ", ".join(f"{f}={faces[f][0].image.name}" for f in FACES if f in faces)
         raise InputError(f"{where}: face {', '.join(missing)} missing (have {have})")
-    return G2DLocation(name, pos, tuple(str(faces[f][0].image) for f in _FACES), tuple(faces[f][1] for f in _FACES))
+    return G2DLocation(name, pos, tuple(str(faces[f][0].image) for f in FACES), tuple(faces[f][1] for f in FACES))
 
 
-def g2d_locations(root: str | Path, cfg: G2DConfig = G2DConfig()) -> list:
-    """The cube map locations of a G2D dataset folder, as ``datagen.cubemap.Location``s."""
-    from .cubemap import Location
-
+def g2d_locations(root: str | Path, cfg: G2DConfig = G2DConfig()) -> list[Location]:
+    """The cube map locations of a G2D dataset folder, as ``datagen.faces.Location``s."""
     caps = read_pose_list(root)
     pose_file = Path(root) if Path(root).is_file() else Path(root) / POSE_FILE
     locs = [_location(g, pose_file, cfg) for g in group_by_position(caps, cfg.position_tol)]
@@ -244,6 +241,5 @@ def apply_face_transform(face: np.ndarray, tr: tuple[int, int, int, int]) -> np.
 
 
 def read_g2d_face(path: str, tr: tuple[int, int, int, int], grayscale: bool = False) -> np.ndarray:
-    from hybridpoint.io import read_image
-
+    """The canonical face of one capture file (its centre square, turned by ``tr``)."""
     return apply_face_transform(centre_square(read_image(path, grayscale), path), tr)

@@ -12,11 +12,14 @@ Stages:
   (eq. Loss), the descriptor correspondences precomputed in the loader workers.
 
 One code path from a laptop to a cluster: a single process, or ``torchrun
---nproc_per_node N -m hybridpoint.train ...`` (DDP over gloo on CPUs, nccl on
-GPUs; shards split across ranks). Determinism: the data order of epoch e is a
-permutation drawn from (seed, rank, e), and every sample's augmentation and label
-draws come from (seed, epoch, index), so a resumed run continues at the exact
-batch and reproduces the uninterrupted run's losses.
+--nproc_per_node N -m hybridpoint.cli.train train ...`` (DDP over gloo on CPUs, nccl
+on GPUs; shards split across ranks; the older ``-m hybridpoint.train ...`` still
+works). Determinism: the data order of epoch e is a permutation drawn from (seed,
+rank, e), and every sample's augmentation and label draws come from (seed, epoch,
+index), so a resumed run continues at the exact batch and reproduces the
+uninterrupted run's losses. This module is the library; ``hybridpoint.cli.train``
+parses the command line and calls ``train`` (the CLI imports this module, never the
+other way round).
 """
 
 from __future__ import annotations
@@ -731,12 +734,11 @@ def run_training(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, st
     return run
 
 
-def main(argv=None):
-    """``python -m hybridpoint.train`` (and torchrun): the same options as ``hybrid-train train``."""
-    from .cli.train import main as cli_main
-
-    cli_main(["train", *(sys.argv[1:] if argv is None else argv)])
-
-
 if __name__ == "__main__":
-    main()
+    # `python -m hybridpoint.train ...` (and `torchrun ... -m hybridpoint.train ...`), the
+    # older spelling of `-m hybridpoint.cli.train train ...`: run that module by name. This
+    # module itself never imports the CLI (which imports it).
+    import runpy
+
+    sys.argv[1:1] = ["train"]
+    runpy.run_module("hybridpoint.cli.train", run_name="__main__", alter_sys=True)

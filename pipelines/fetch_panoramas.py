@@ -64,7 +64,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datagen.cubemap import FACE_AXES, FACES  # (forward, right, down) of each canonical face
+from datagen.faces import FACE_AXES, FACES  # (forward, right, down) of each canonical face
 
 #: Canonical face <- three.js / OpenGL file (see the module docstring), no flips.
 GL_TO_CANONICAL = {"F": "posz", "R": "posx", "B": "negz", "L": "negx", "U": "posy", "D": "negy"}

@@ -26,7 +26,7 @@ ENTRY = {
 
 
 def torchrun(nproc: int) -> list[str]:
-    """``torchrun --nproc_per_node N -m hybridpoint.train`` (same options as ``hybrid-train train``)."""
+    """``torchrun --nproc_per_node N -m hybridpoint.cli.train train`` (``hybrid-train train`` on N processes)."""
     return [
         sys.executable,
         "-m",
@@ -34,7 +34,8 @@ def torchrun(nproc: int) -> list[str]:
         "--standalone",
         f"--nproc_per_node={nproc}",
         "-m",
-        "hybridpoint.train",
+        "hybridpoint.cli.train",
+        "train",
     ]
 
 
@@ -99,7 +100,7 @@ def train(out: Path, *opts, log=None, nproc: int = 1, command: str = "train") ->
     resume = ["--resume"] if ckpt.exists() else []
     if nproc > 1:
         run(
-            f"torchrun --nproc_per_node {nproc} -m hybridpoint.train",
+            f"torchrun --nproc_per_node {nproc} -m hybridpoint.cli.train train",
             "--out",
             out,
             *(resume or opts),

@@ -40,7 +40,7 @@ def cli():
           --config configs/demo-detector.toml --out runs/det1
       hybrid-train --shards runs/hybrid --labels runs/hybrid/labels/round2 --stage joint \\
           --init runs/det2/checkpoint.pt --config configs/demo-joint.toml --out runs/joint
-      torchrun --nproc_per_node 4 -m hybridpoint.train --shards runs/hybrid ... --out runs/joint
+      torchrun --nproc_per_node 4 -m hybridpoint.cli.train train --shards runs/hybrid ... --out runs/joint
     """
 
 
@@ -103,7 +103,7 @@ def train_cmd(config_path, out, resume, stop_at, **opts):
       hybrid-train --shards runs/hybrid --labels runs/hybrid/labels/round2 --stage joint \\
           --config configs/paper-joint.toml --out runs/joint
       hybrid-train --out runs/joint --resume
-      torchrun --nproc_per_node 2 -m hybridpoint.train --shards runs/shapes --out runs/ddp
+      torchrun --nproc_per_node 2 -m hybridpoint.cli.train train --shards runs/shapes --out runs/ddp
     """
     from ..config import from_file, merge
     from ..io import read_json

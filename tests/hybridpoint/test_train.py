@@ -311,6 +311,7 @@ def test_every_shipped_config_loads(repo_dir):
     paths = sorted((repo_dir / "configs").glob("*.toml"))
     assert len(paths) >= 5
     from datagen.perspectives import PerspectivesConfig
+    from hybridpoint.finetune import FinetuneConfig
 
     for p in paths:
         base = (
@@ -318,6 +319,8 @@ def test_every_shipped_config_loads(repo_dir):
             if "adaptation" in p.name
             else PerspectivesConfig()
             if "views" in p.name
+            else FinetuneConfig()
+            if "finetune" in p.name
             else TrainConfig()
         )
         cfg = from_file(base, p)

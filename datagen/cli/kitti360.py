@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import click
 
+from datagen.kitti360 import Kitti360Config, report_lines, subsample_kitti360
 from hybridpoint.config import from_file
-
-from .kitti360 import Kitti360Config, report_lines, subsample_kitti360
 
 
 def _names(value: str | None) -> tuple[str, ...]:

@@ -27,9 +27,8 @@ def merge_index_cmd(set_dir: Path, no_check_digests: bool):
           --wrap 'hybrid-datagen sample-perspectives fe out --k 5 --shard-index $SLURM_ARRAY_TASK_ID --num-shards 8'
       hybrid-datagen merge-index out
     """
+    from datagen.cards import write_card
     from hybridpoint.shards import merge_index
-
-    from .cards import write_card
 
     index = merge_index(set_dir, card_writer=write_card, check_digests=not no_check_digests)
     click.echo(f"{set_dir / 'index.json'}: {index['count']} {index['kind']} samples in {len(index['shards'])} shards")

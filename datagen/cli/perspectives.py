@@ -8,11 +8,7 @@ import sys
 
 import click
 
-from hybridpoint.cli.common import parse_size
-from hybridpoint.config import from_file, merge
-from hybridpoint.io import InputError
-
-from .perspectives import (
+from datagen.perspectives import (
     ImagesConfig,
     PairsConfig,
     PerspectivesConfig,
@@ -20,6 +16,9 @@ from .perspectives import (
     make_images_set,
     make_pairs_set,
 )
+from hybridpoint.cli.common import parse_size
+from hybridpoint.config import from_file, merge
+from hybridpoint.io import InputError
 
 
 def _report(out: str, index: dict, what: str) -> None:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .inspect import inspect_set
+from datagen.inspect import inspect_set
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import click
 
+from datagen.shapes import PRIMITIVES, ShapesConfig, make_shapes_set
 from hybridpoint.cli.common import parse_size
 from hybridpoint.config import from_file
 from hybridpoint.io import InputError
 
-from .perspectives_cli import _command_line
-from .shapes import PRIMITIVES, ShapesConfig, make_shapes_set
+from .perspectives import _command_line
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import click
 
+from datagen.cubemap import LAYOUTS, CubemapConfig
+from datagen.cubemap import cubemap2fisheye as run
 from hybridpoint.cli.common import parse_size
 from hybridpoint.io import InputError
-
-from .cubemap import LAYOUTS, CubemapConfig
-from .cubemap import cubemap2fisheye as run
 
 
 def _params(items: tuple[str, ...]) -> dict[str, float]:

@@ -1,0 +1,116 @@
+"""The datagen import graph is acyclic, the cube-map code imports downward from its leaf
+(datagen/faces.py), and no library module imports a CLI module (issue 10)."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(REPO).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def imports(path: Path) -> set[str]:
+    """Every module a file imports, at any depth (imports inside functions count)."""
+    name = module_name(path)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                parts = parts[: len(parts) - node.level + 1]
+                base = ".".join(parts + ([base] if base else []))
+            out.add(base)
+            out |= {f"{base}.{a.name}" for a in node.names}  # `from . import x` may name a module
+    return out
+
+
+def graph(root: str) -> dict[str, set[str]]:
+    files = {module_name(p): p for p in (REPO / root).rglob("*.py")}
+    return {m: {i for i in imports(p) if i in files and i != m} for m, p in files.items()}
+
+
+def find_cycle(g: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(m):
+        state[m] = 1
+        stack.append(m)
+        for n in sorted(g[m]):
+            if state.get(n) == 1:
+                return stack[stack.index(n) :] + [n]
+            if n not in state and (c := visit(n)):
+                return c
+        stack.pop()
+        state[m] = 2
+        return None
+
+    for m in sorted(g):
+        if m not in state and (c := visit(m)):
+            return c
+    return None
+
+
+def test_datagen_has_no_import_cycle():
+    g = graph("datagen")
+    assert "datagen.faces" in g and "datagen.cli.cubemap" in g
+    assert find_cycle(g) is None, " -> ".join(find_cycle(g))
+
+
+def test_cube_map_code_imports_downward_from_faces():
+    g = graph("datagen")
+    datagen_deps = {m: {d for d in deps if d.startswith("datagen.")} for m, deps in g.items()}
+    assert datagen_deps["datagen.faces"] == set()
+    assert datagen_deps["datagen.rotations"] == set()
+    assert datagen_deps["datagen.g2d"] == {"datagen.faces"}
+    assert "datagen.cubemap" not in datagen_deps["datagen.g2d"] | datagen_deps["datagen.locations"]
+    # FACES and FACE_AXES have one home
+    for path in (REPO / "datagen").rglob("*.py"):
+        body = ast.parse(path.read_text(encoding="utf-8")).body
+        defined = {t.id for n in body if isinstance(n, ast.Assign) for t in n.targets if isinstance(t, ast.Name)}
+        if path.name != "faces.py":
+            assert not defined & {"FACES", "_FACES", "FACE_AXES"}, path
+
+
+@pytest.mark.parametrize("root", ["datagen", "hybridpoint"])
+def test_library_modules_never_import_a_cli_module(root):
+    g = graph(root)
+    for m, deps in g.items():
+        if ".cli" in m:
+            continue
+        assert not [d for d in deps if ".cli" in d], f"{m} imports {sorted(d for d in deps if '.cli' in d)}"
+    # the other direction: hybridpoint.train does not import hybridpoint.cli.train at any depth
+    if root == "hybridpoint":
+        assert not any(i.startswith("hybridpoint.cli") for i in imports(REPO / "hybridpoint" / "train.py"))
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["-m", "hybridpoint.cli.train", "train", "--help"], ["-m", "hybridpoint.train", "--help"]],
+    ids=["canonical", "older-spelling"],
+)
+def test_both_torchrun_module_spellings_start_the_train_command(argv):
+    r = subprocess.run([sys.executable, *argv], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "Train on shard sets" in r.stdout and "--stop-at" in r.stdout
+
+
+def test_python_m_datagen_cli_runs_the_group():
+    r = subprocess.run([sys.executable, "-m", "datagen.cli", "--help"], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "cubemap2fisheye" in r.stdout and "synthetic-shapes" in r.stdout
