@@ -460,3 +460,77 @@ def test_import_does_not_import_torch():
     code = "import sys, hybridpoint.shards; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=_REPO)
     assert out.stdout.strip() == "False"
+
+
+# -- the kind registry ----------------------------------------------------------------------------
+
+
+def test_registry_is_consistent():
+    from hybridpoint.shards.verify import VALUE_CHECKS
+
+    assert S.KINDS == ("hybrid", "images", "shapes") == tuple(S.SHARD_KINDS)
+    for name, kind in S.SHARD_KINDS.items():
+        assert kind.name == name
+        cols = kind.all_columns
+        assert kind.image in kind.columns and cols[kind.image].dtype == "uint8"
+        assert "source/id" in kind.columns
+        assert kind.views is None or kind.views in kind.columns
+        for n, c in cols.items():
+            assert c.dtype in ("uint8", "float64", "float32", "int32", "str"), n
+            assert c.check is None or c.check in VALUE_CHECKS, n
+            assert c.per_view is None or kind.views is not None, n
+            assert c.ragged is None or cols[c.ragged.count].dtype == "int32", n
+        assert S.schema(name) == {n: (c.dtype, c.ranks) for n, c in kind.columns.items()}
+        cls = getattr(S, kind.dataset)
+        assert cls.kind == name and cls.__module__ == "hybridpoint.shards.datasets"
+        assert kind.mixin is None or issubclass(cls, kind.mixin)
+    with pytest.raises(ValueError, match="unknown shard kind"):
+        S.schema("nope")
+
+
+def fake_pairs(i: int) -> dict:
+    rng = np.random.default_rng([9, i])
+    return {
+        "left/image": rng.integers(0, 256, (SIZE, SIZE), dtype=np.uint8),
+        "right/image": rng.integers(0, 256, (2, SIZE, SIZE), dtype=np.uint8),
+        "right/H": np.eye(3) + rng.normal(0, 0.05, (2, 3, 3)),
+        "corners": rng.uniform(0, SIZE - 1, (i % 3, 2)),
+        "num_corners": i % 3,
+        "source/id": f"p{i}",
+    }
+
+
+def test_a_new_kind_is_one_registry_entry(tmp_path, monkeypatch):
+    """Writer, driver, verify and ShardSet work for a kind that exists only as an entry of SHARD_KINDS."""
+    from hybridpoint.shards.format import Column, Ragged, ShardKind
+
+    image = Column("uint8", (2, 3))
+    toy = ShardKind(
+        name="pairs",
+        columns={
+            "left/image": image,
+            "right/image": Column("uint8", (3, 4)),
+            "right/H": Column("float64", (3,), per_view=(3, 3), check="invertible"),
+            "corners": Column("float32", (2,), ragged=Ragged(count="num_corners", item=(2,)), check="points"),
+            "num_corners": Column("int32", (0,)),
+            "source/id": Column("str", (0,), check="nonempty"),
+        },
+        image="left/image",
+        views="right/image",
+        dataset="PairsDataset",
+        doc="``pairs`` sets: a test kind.",
+    )
+    monkeypatch.setitem(S.SHARD_KINDS, "pairs", toy)
+    d = tmp_path / "p"
+    S.generate_set(d, "pairs", 5, fake_pairs, CONFIG, 2)
+    assert S.verify_set(d) == []
+    ss = S.ShardSet(d, kind="pairs")
+    for i in range(5):
+        got, want = ss.sample(i), fake_pairs(i)
+        np.testing.assert_array_equal(got["right/image"], want["right/image"])
+        np.testing.assert_array_equal(got["right/H"], want["right/H"])
+        np.testing.assert_array_equal(got["corners"], want["corners"].astype(np.float32))
+        assert got["num_corners"] == i % 3 and got["source/id"] == f"p{i}"
+    bad = dict(S.stack_samples("pairs", [fake_pairs(0)]), **{"right/H": np.zeros((1, 3, 3, 3))})
+    with pytest.raises(ValueError, match=r"right/H: expected \(N, 2, 3, 3\)"):
+        S.write_shard(tmp_path / "x.h5", "pairs", bad, {})
