@@ -17,8 +17,9 @@ L(I) is the mean over the valid cells. L_det = L(I) + mean over the K views of L
 
 Descriptor (eq. descriptor): for view k, D_k are the fisheye cells whose centroid
 maps inside perspective view k through the hybrid homography, x2 ~ K H r with
-r = camera.unproject(centroid): the ray must be valid, in front of the perspective
-camera (third coordinate of K H r > 0), and x2 inside [-0.5, w'-0.5] x [-0.5, h'-0.5].
+r = camera.unproject(centroid) (:func:`hybridpoint.geometry.homography.fisheye_to_perspective`):
+the ray must be valid, in front of the perspective camera (third coordinate of K H r > 0),
+and x2 inside [-0.5, w'-0.5] x [-0.5, h'-0.5].
 The positive is the perspective cell containing x2: column floor((x2 + 0.5) / 8),
 row floor((y2 + 0.5) / 8) (clamped to the last cell for x2 = w' - 0.5 exactly).
 L_{d o f}(I, I'_k) = mean over D_k of -log softmax_tau(d . d'), the softmax over ALL
@@ -37,6 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from .geometry.cameras import CameraModel
+from .geometry.homography import fisheye_to_perspective
 from .io import InputError
 
 CELL = 8
@@ -216,13 +218,8 @@ def descriptor_correspondences(
     hc, wc = fh // cell, fw // cell
     jj, ii = np.meshgrid(np.arange(wc), np.arange(hc))
     centroids = np.stack([cell * jj + (cell - 1) / 2, cell * ii + (cell - 1) / 2], axis=-1).reshape(-1, 2)
-    rays, ok = fisheye_camera.unproject(centroids)
-    y = rays @ (K @ H).T
-    z = y[:, 2]
-    ok &= z > 0
-    zs = np.where(ok, z, 1.0)
-    x2, y2 = y[:, 0] / zs, y[:, 1] / zs
-    ok &= (x2 >= -0.5) & (x2 <= pw - 0.5) & (y2 >= -0.5) & (y2 <= ph - 0.5)
+    x2y2, ok = fisheye_to_perspective(centroids, fisheye_camera, K, H, (pw, ph))
+    x2, y2 = x2y2[:, 0], x2y2[:, 1]
     pwc, phc = pw // cell, ph // cell
     col = np.clip(np.floor((x2[ok] + 0.5) / cell).astype(np.int64), 0, pwc - 1)
     row = np.clip(np.floor((y2[ok] + 0.5) / cell).astype(np.int64), 0, phc - 1)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import pkgutil
+import sys
 
 import cv2
 import numpy as np
@@ -33,6 +35,7 @@ from hybridpoint.geometry.cameras import (
     load_camera,
     read_kitti360_yaml,
     read_ocam_calib,
+    register,
     save_camera,
 )
 from hybridpoint.io import InputError
@@ -63,12 +66,28 @@ def synthetic_cameras() -> dict[str, CameraModel]:
     }
 
 
+def registry_cameras() -> dict[str, CameraModel]:
+    """One centred camera (``fisheye_like``) per registered model that offers one, taken from
+    the registry, so that a newly registered model runs through the tests below unedited."""
+    cams = {}
+    for model, cls in sorted(MODELS.items()):
+        if cls.has_centred():
+            fov = min(0.9 * fov_limit_deg(model, **FISHEYE_DEFAULTS.get(model, {})), 200.0)
+            cams[f"registry_{model}"] = fisheye_like(model, (90, 76), fov)
+    return cams
+
+
+# cameras read from the calibration files (shared_dir), with the model each one must have
+FILE_CAMERAS = {"ocam_file": "ocam", "kitti360_02": "mei", "gear360": "double_sphere"}
+
+
 def all_cameras(shared) -> dict[str, CameraModel]:
-    cams = synthetic_cameras()
+    cams = {**synthetic_cameras(), **registry_cameras()}
     if shared is not None:
         cams["ocam_file"] = read_ocam_calib(shared / OCAM_TXT).resized(325, 270)
         cams["kitti360_02"] = read_kitti360_yaml(shared / KITTI[0]).resized(175, 175)
         cams["gear360"] = load_camera(shared / DS_JSON[0]).resized(121, 121)
+        assert {n: type(cams[n]).model for n in FILE_CAMERAS} == FILE_CAMERAS
     return cams
 
 
@@ -77,7 +96,12 @@ def cams(shared_dir):
     return all_cameras(shared_dir)
 
 
-CAM_NAMES = list(synthetic_cameras()) + ["ocam_file", "kitti360_02", "gear360"]
+# the cameras of the tests run over all models, and each one's model
+CAM_MODELS = {
+    **{n: type(c).model for n, c in {**synthetic_cameras(), **registry_cameras()}.items()},
+    **FILE_CAMERAS,
+}
+CAM_NAMES = list(CAM_MODELS)
 
 
 def sphere_rays(n: int, seed: int = 0) -> np.ndarray:
@@ -94,8 +118,39 @@ def angle_deg(a, b):
 
 
 def test_every_model_is_covered():
-    covered = {type(c).model for c in synthetic_cameras().values()} | {"ocam"}
-    assert covered == set(MODELS)
+    """Every registered model runs through the round-trip / projection tests (CAM_NAMES): by a
+    hand-written camera, a calibration file, or its ``fisheye_like`` camera from the registry."""
+    covered = set(CAM_MODELS.values())
+    assert covered == set(MODELS), (
+        f"not covered: {sorted(set(MODELS) - covered)}; stale: {sorted(covered - set(MODELS))}"
+    )
+    assert {m for m, c in MODELS.items() if not c.has_centred()} <= {CAM_MODELS[n] for n in FILE_CAMERAS} | {
+        type(c).model for c in synthetic_cameras().values()
+    }, "a model without fisheye_like needs a hand-written or file camera here"
+    import hybridpoint.geometry.cameras as package
+
+    # every module of the package is imported, so a new model file registers itself
+    assert all(f"{package.__name__}.{m.name}" in sys.modules for m in pkgutil.iter_modules(package.__path__))
+
+
+def test_register_a_model():
+    """What a new model file does: ``@register`` makes it readable from JSON and known to the
+    factory; a second class under a taken name is refused."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Toy(Pinhole):
+        model = "toy_pinhole"
+
+    try:
+        assert register(Toy) is Toy and MODELS["toy_pinhole"] is Toy
+        cam = camera_from_json(Toy(width=8, height=6, fx=5.0, fy=5.0, cx=3.5, cy=2.5).to_json())
+        assert type(cam) is Toy
+        assert type(fisheye_like("toy_pinhole", 20, 90.0)) is Toy  # Pinhole's _centred, inherited
+        assert fov_limit_deg("toy_pinhole") == 180.0
+    finally:
+        MODELS.pop("toy_pinhole", None)
+    with pytest.raises(ValueError, match="registered twice"):
+        register(dataclasses.make_dataclass("Other", [], bases=(Pinhole,), frozen=True))
 
 
 @pytest.mark.parametrize("name", CAM_NAMES)
@@ -184,7 +239,7 @@ def test_resized(cams, name):
     np.testing.assert_allclose(back.project(rays[both])[0], px[both], atol=1e-8)
 
 
-@pytest.mark.parametrize("name", [n for n in CAM_NAMES if n != "pinhole"])
+@pytest.mark.parametrize("name", [n for n in CAM_NAMES if CAM_MODELS[n] != "pinhole"])
 def test_valid_mask(cams, name):
     """The mask is the inside of the projected FOV boundary (theta = max FOV / 2), within the image."""
     cam = cams[name]
