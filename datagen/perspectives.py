@@ -50,7 +50,8 @@ class PerspectivesConfig:
     # views: ranges of H = H_R H_s H_k H_h H_T, K's FOV and the view size (paper: 320x320)
     homography: HomographyConfig = field(default_factory=HomographyConfig)
 
-    def __post_init__(self):
+    def validate(self) -> PerspectivesConfig:
+        """InputError naming the option of the first value out of range; else self."""
         if self.k < 1:
             raise InputError(f"--k: must be >= 1, got {self.k}")
         if self.split not in ("all", "train", "test"):
@@ -63,6 +64,7 @@ class PerspectivesConfig:
             raise InputError(f"--size: must be at least 2x2, got {self.size}")
         if self.max_images < 0:
             raise InputError(f"--max-images: must be >= 0, got {self.max_images}")
+        return self
 
 
 # -- input folders --------------------------------------------------------------------
@@ -295,11 +297,13 @@ class PairsConfig:
     perspective_size: tuple[int, ...] = ()  # stored (width, height) of the perspective images; () = native
     color: bool = False
 
-    def __post_init__(self):
+    def validate(self) -> PairsConfig:
+        """InputError for a size that is neither native nor at least 2x2; else self."""
         for name in ("fisheye_size", "perspective_size"):
             v = tuple(getattr(self, name))
             if v and (len(v) != 2 or min(v) < 2):
                 raise InputError(f"pack-pairs: {name} must be () (native) or (width, height) >= 2, got {v}")
+        return self
 
 
 @dataclass(frozen=True)
@@ -459,6 +463,7 @@ def make_hybrid_set(
     """sample-perspectives: the hybrid set (or one job-array slice of it) of a fisheye folder -> index."""
     from hybridpoint.shards import generate_set
 
+    cfg = cfg.validate()
     input_dir = Path(input_dir)
     camera, entries = read_fisheye_folder(input_dir)
     entries = split_entries(entries, cfg.seed, cfg.test_fraction, cfg.split, cfg.max_images)
@@ -566,6 +571,7 @@ def make_pairs_set(
     from hybridpoint.config import to_dict
     from hybridpoint.shards import generate_set
 
+    cfg = cfg.validate()
     pairs_file = Path(pairs_file)
     pairs = read_pairs(pairs_file)
     # a shard stores one image size per dataset: native sizes must agree across the pairs

@@ -1,4 +1,14 @@
-"""Strict dataclass configs: user values merged over commented defaults; unknown keys are an error.
+"""Strict dataclass configs and the one config path of every command.
+
+A command's config is a dataclass whose field defaults (with a comment each) are the
+only home of its defaults. Every command builds it the same way, ``resolve``:
+
+1. the dataclass defaults (or a resumed run's saved config.json),
+2. then ``--config FILE`` (TOML or JSON; unknown keys are an error naming the file),
+3. then only the flags the user gave (``hybridpoint.cli.common.config_option`` and
+   ``given_flags``: a flag left at its default never overrides the file),
+4. then ``validate``: the config's own ``validate()`` method (and those of the configs
+   nested in it), the one place its values are checked.
 
 Usage::
 
@@ -8,6 +18,7 @@ Usage::
         det: DetectorLossConfig = field(default_factory=DetectorLossConfig)
 
     cfg = merge(TrainConfig(), load_toml("exp.toml"))   # InputError on a typo
+    cfg = resolve(TrainConfig(), "exp.toml", {"lr": 0.01})  # file, then flags, then validate
     to_dict(cfg)                                          # plain JSON-able dict, saved with every run
 """
 
@@ -133,6 +144,57 @@ def from_file(base: T, path: str | Path) -> T:
     else:
         data = load_toml(path)
     return merge(base, data, str(path))
+
+
+def validate(cfg: T) -> T:
+    """Run the checks of a config: the ``validate()`` method of each nested config (inner
+    first) and then its own, where they have one. Returns ``cfg``; InputError naming the
+    option or key of the first bad value."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            validate(value)
+    check = getattr(cfg, "validate", None)
+    if callable(check):
+        check()
+    return cfg
+
+
+def resolve(base: T, config_file: str | Path | None = None, flags: dict | None = None, where="command line") -> T:
+    """The one config path of every command: ``base`` (the dataclass defaults, or a resumed
+    run's saved config merged over them), then ``config_file`` (TOML/JSON), then ``flags``
+    (a nested dict of only the options the user gave), then ``validate``."""
+    cfg = merge(from_file(base, config_file) if config_file else base, flags, where)
+    try:
+        return validate(cfg)
+    except InputError as e:
+        if config_file is None or str(e).startswith(str(config_file)):
+            raise
+        try:  # name the file when its values are what fails (the same flags pass without it)
+            validate(merge(base, flags, where))
+        except InputError:
+            raise e from None
+        raise InputError(f"{config_file}: {e}") from None
+
+
+def nested(flat: dict[str, Any]) -> dict:
+    """{"a.b": 1, "c": 2} -> {"a": {"b": 1}, "c": 2} (dotted keys into nested tables)."""
+    out: dict = {}
+    for key, value in flat.items():
+        *parents, last = key.split(".")
+        d = out
+        for p in parents:
+            d = d.setdefault(p, {})
+        d[last] = value
+    return out
+
+
+def default_of(cls: type, key: str) -> Any:
+    """The default of a (dotted) key of config dataclass ``cls``, e.g. ``default_of(TrainConfig, "data.workers")``."""
+    value: Any = cls()
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
 
 
 def config_json(cfg: Any) -> str:

@@ -90,32 +90,32 @@ class TrainConfig:
     tensorboard: bool = False  # also log to TensorBoard (needs the tensorboard package)
     log_sample_ids: bool = False  # write the sample ids of every batch to samples.rank<r>.jsonl
 
-
-def validate_config(cfg: TrainConfig) -> None:
-    """InputError for values no run could use (checked before any work starts)."""
-    if cfg.stage not in STAGES:
-        raise InputError(f"config: stage must be one of {', '.join(STAGES)}, got {cfg.stage!r}")
-    if not cfg.data.shards:
-        raise InputError("config: data.shards is empty (give --shards)")
-    if cfg.data.labels and len(cfg.data.labels) != len(cfg.data.shards):
-        raise InputError(
-            f"config: {len(cfg.data.labels)} label folders for {len(cfg.data.shards)} shard sets "
-            '(give one per set, "" for a shapes set)'
-        )
-    for name, v in (
-        ("steps", cfg.steps),
-        ("data.batch_size", cfg.data.batch_size),
-        ("checkpoint_every", cfg.checkpoint_every),
-        ("log_every", cfg.log_every),
-    ):
-        if v < 1:
-            raise InputError(f"config: {name} must be >= 1, got {v}")
-    if cfg.optim.schedule not in ("constant", "cosine"):
-        raise InputError(f"config: optim.schedule must be constant or cosine, got {cfg.optim.schedule!r}")
-    if cfg.amp not in ("bf16", "none"):
-        raise InputError(f"config: amp must be bf16 or none, got {cfg.amp!r}")
-    if cfg.device not in ("auto", "cpu", "cuda"):
-        raise InputError(f"config: device must be auto, cpu or cuda, got {cfg.device!r}")
+    def validate(self) -> TrainConfig:
+        """InputError for values no run could use (checked before any work starts)."""
+        if self.stage not in STAGES:
+            raise InputError(f"config: stage must be one of {', '.join(STAGES)}, got {self.stage!r}")
+        if not self.data.shards:
+            raise InputError("config: data.shards is empty (give --shards)")
+        if self.data.labels and len(self.data.labels) != len(self.data.shards):
+            raise InputError(
+                f"config: {len(self.data.labels)} label folders for {len(self.data.shards)} shard sets "
+                '(give one per set, "" for a shapes set)'
+            )
+        for name, v in (
+            ("steps", self.steps),
+            ("data.batch_size", self.data.batch_size),
+            ("checkpoint_every", self.checkpoint_every),
+            ("log_every", self.log_every),
+        ):
+            if v < 1:
+                raise InputError(f"config: {name} must be >= 1, got {v}")
+        if self.optim.schedule not in ("constant", "cosine"):
+            raise InputError(f"config: optim.schedule must be constant or cosine, got {self.optim.schedule!r}")
+        if self.amp not in ("bf16", "none"):
+            raise InputError(f"config: amp must be bf16 or none, got {self.amp!r}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise InputError(f"config: device must be auto, cpu or cuda, got {self.device!r}")
+        return self
 
 
 class NonFiniteLoss(RuntimeError):
@@ -707,7 +707,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, stop_at: 
 
 def run_training(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, stop_at: int | None = None) -> TrainRun:
     """``train``, returning the finished run (its ``model`` is this process's network)."""
-    validate_config(cfg)
+    cfg.validate()
     run_dir = Path(run_dir)
     if not resume and (run_dir / "checkpoint.pt").exists():
         raise InputError(f"{run_dir}: holds a checkpoint already; continue it with --resume or choose another --out")

@@ -1,4 +1,8 @@
-"""`hybrid-datagen cubemap2fisheye`: parse options, build the camera and config, call datagen.cubemap."""
+"""`hybrid-datagen cubemap2fisheye`: parse options, build the camera and config, call datagen.cubemap.
+
+The config is ``CubemapConfig`` (its defaults, then ``--config``, then the options given:
+``hybridpoint.config.resolve``); the camera comes from ``--camera`` or ``--model/--size/--fov/--param``.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,8 @@ import click
 
 from datagen.cubemap import LAYOUTS, CubemapConfig
 from datagen.cubemap import cubemap2fisheye as run
-from hybridpoint.cli.common import parse_size
+from hybridpoint.cli.common import config_option, given_flags, parse_size, show_value
+from hybridpoint.config import resolve
 from hybridpoint.io import InputError
 
 
@@ -47,13 +52,38 @@ def build_camera(camera_file, model: str, size: str, fov: float, params: tuple[s
         raise InputError(f"--model/--fov/--param: {e}") from None
 
 
+def _face_names(text: str) -> dict:
+    return {"face_names": [n.strip() for n in text.split(",")]}
+
+
+def _orientations(items: tuple[str, ...]) -> dict:
+    return {"orientations": [list(_orientation(o)) for o in items]}
+
+
+def _show_orientations(value) -> str:
+    return " ".join(",".join(f"{v:g}" for v in o) for o in value)
+
+
+CFG = CubemapConfig
+
+
 @click.command("cubemap2fisheye", context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("input", type=click.Path(path_type=str))
 @click.argument("out", type=click.Path(path_type=str))
-@click.option("--layout", required=True, type=click.Choice(LAYOUTS), help="Input layout (never guessed).")
-@click.option(
+@config_option(
+    "--layout",
+    config=CFG,
+    key="layout",
+    required=True,
+    type=click.Choice(LAYOUTS),
+    help="Input layout (never guessed).",
+)
+@config_option(
     "--face-names",
-    default=None,
+    config=CFG,
+    key="face_names",
+    to_config=_face_names,
+    show=lambda v: show_value(v) or None,
     help="Face file names in the layout's order, comma separated (faces: F,R,B,L,U,D; "
     "opengl: posx,negx,posy,negy,posz,negz; omniscv: 1,...,6). A name without extension matches .png/.jpg/...",
 )
@@ -75,49 +105,61 @@ def build_camera(camera_file, model: str, size: str, fov: float, params: tuple[s
 @click.option(
     "--param", "params", multiple=True, help="Model parameter NAME=VALUE (e.g. k1=0.05, xi=0.8, alpha=0.6); repeatable."
 )
-@click.option(
+@config_option(
     "--rotations",
+    config=CFG,
+    key="rotations",
     type=int,
-    default=None,
-    help="N random virtual-camera orientations per location (seeded); default: the fixed --orientation.",
+    help="N random virtual-camera orientations per location (seeded); 0: the fixed --orientation.",
 )
-@click.option(
+@config_option(
     "--orientation",
     "orientations",
+    config=CFG,
+    key="orientations",
     multiple=True,
+    to_config=_orientations,
+    show=_show_orientations,
     help="Fixed YAW,PITCH,ROLL in degrees (yaw > 0 right, pitch > 0 up, roll > 0 clockwise); "
-    "repeatable, one image each. Default 0,0,0.",
+    "repeatable, one image each.",
 )
-@click.option(
+@config_option(
     "--max-tilt",
+    config=CFG,
+    key="max_tilt_deg",
     type=float,
-    default=None,
     help="Random orientations: optical axis uniform over directions within this elevation of the horizon "
-    "(90 = whole sphere; default 90).",
+    "(90 = whole sphere).",
 )
-@click.option(
-    "--max-roll", type=float, default=None, help="Random orientations: roll uniform in [-max, max] degrees (default 0)."
+@config_option(
+    "--max-roll",
+    config=CFG,
+    key="max_roll_deg",
+    type=float,
+    help="Random orientations: roll uniform in [-max, max] degrees.",
 )
-@click.option("--seed", type=int, default=None, help="Seed of the random orientations (default 0).")
-@click.option("--grayscale/--colour", default=None, help="Write 8-bit gray or RGB PNGs (default RGB).")
-@click.option(
+@config_option("--seed", config=CFG, key="seed", type=int, help="Seed of the random orientations.")
+@config_option("--grayscale/--colour", config=CFG, key="grayscale", help="Write 8-bit gray or RGB PNGs.")
+@config_option(
     "--g2d-position-tol",
+    config=CFG,
+    key="g2d_position_tol",
     type=float,
-    default=None,
-    help="g2d: captures within this distance (game units) are one location (default 0.01).",
+    help="g2d: captures within this distance (game units) are one location.",
 )
-@click.option(
+@config_option(
     "--g2d-angle-tol",
+    config=CFG,
+    key="g2d_angle_tol_deg",
     type=float,
-    default=None,
-    help="g2d: tolerance in degrees of a capture's rotation to a cube face direction (default 1).",
+    help="g2d: tolerance in degrees of a capture's rotation to a cube face direction.",
 )
 @click.option(
     "--config",
     "config_file",
     type=click.Path(path_type=str),
     default=None,
-    help="TOML/JSON file with CubemapConfig keys; command-line options override it.",
+    help="TOML/JSON file with CubemapConfig keys, over the defaults; the options given override it.",
 )
 @click.option(
     "--workers",
@@ -126,27 +168,7 @@ def build_camera(camera_file, model: str, size: str, fov: float, params: tuple[s
     show_default=True,
     help="Processes (over locations); the output bytes do not depend on it.",
 )
-def cubemap2fisheye(
-    input,
-    out,
-    layout,
-    face_names,
-    camera_file,
-    model,
-    size,
-    fov,
-    params,
-    rotations,
-    orientations,
-    max_tilt,
-    max_roll,
-    seed,
-    grayscale,
-    g2d_position_tol,
-    g2d_angle_tol,
-    config_file,
-    workers,
-):
+def cubemap2fisheye(input, out, camera_file, model, size, fov, params, orientations, config_file, workers, **_):
     """Convert cube maps (or panoramas, or G2D captures) in INPUT into fisheye images in OUT.
 
     OUT gets images/<location>_<k>.png, camera.json (the exact calibration; pixels
@@ -168,27 +190,7 @@ def cubemap2fisheye(
       hybrid-datagen cubemap2fisheye panos/ runs/pano --layout equirect --camera camera.json \\
           --orientation 0,0,0 --orientation 90,0,0
     """
-    from hybridpoint.config import from_file, merge
-
-    cfg = from_file(CubemapConfig(), config_file) if config_file else CubemapConfig()
-    over = {"layout": layout}
-    if face_names is not None:
-        over["face_names"] = [n.strip() for n in face_names.split(",")]
-    if rotations is not None:
-        over["rotations"] = rotations
-    if orientations:
-        over["orientations"] = [list(_orientation(o)) for o in orientations]
-    for key, val in (
-        ("max_tilt_deg", max_tilt),
-        ("max_roll_deg", max_roll),
-        ("seed", seed),
-        ("grayscale", grayscale),
-        ("g2d_position_tol", g2d_position_tol),
-        ("g2d_angle_tol_deg", g2d_angle_tol),
-    ):
-        if val is not None:
-            over[key] = val
-    cfg = merge(cfg, over, "options")
+    cfg = resolve(CubemapConfig(), config_file, given_flags())
     if orientations and cfg.rotations > 0:
         raise InputError("--orientation: not with --rotations (random orientations)")
     if workers < 1:

@@ -1,10 +1,11 @@
-"""`hybrid-datagen sample-perspectives | pack-images | pack-pairs`: parse options, call datagen.perspectives."""
+"""`hybrid-datagen sample-perspectives | pack-images | pack-pairs`: parse options, call datagen.perspectives.
+
+Each builds its config (``PerspectivesConfig``, ``ImagesConfig``, ``PairsConfig``) by
+``hybridpoint.config.resolve``: the dataclass defaults, then ``--config`` (sample-perspectives),
+then the options given.
+"""
 
 from __future__ import annotations
-
-import functools
-import shlex
-import sys
 
 import click
 
@@ -16,87 +17,50 @@ from datagen.perspectives import (
     make_images_set,
     make_pairs_set,
 )
-from hybridpoint.cli.common import parse_size
-from hybridpoint.config import from_file, merge
-from hybridpoint.io import InputError
+from hybridpoint.cli.common import config_option, format_size, given_flags, parse_size
+from hybridpoint.config import resolve
+
+from .common import command_line, report, set_options
 
 
-def _report(out: str, index: dict, what: str) -> None:
-    if "shard_index" in index:  # one slice of a job array: a partial index
-        click.echo(
-            f"{out}: slice {index['shard_index']} of {index['num_shards']}: {len(index['shards'])} shards done; "
-            "run merge-index when every slice is",
-            err=True,
-        )
-    else:
-        click.echo(f"{out}: {index['count']} {what} in {len(index['shards'])} shards", err=True)
-
-
-def _command_line() -> str:
-    return "hybrid-datagen " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-
-
-def _slicing(f, size: bool = True):
-    f = click.option(
-        "--num-shards",
-        type=int,
-        default=1,
-        show_default=True,
-        help="Job-array size: the set is made by this many independent jobs.",
-    )(f)
-    f = click.option(
-        "--shard-index",
-        type=int,
-        default=0,
-        show_default=True,
-        help="This job's slice (0-based): it makes shards i with i % N == I; run merge-index when all are done.",
-    )(f)
-    f = click.option(
-        "--workers", type=int, default=1, show_default=True, help="Worker processes (same bytes for any number)."
-    )(f)
-    f = click.option("--samples-per-shard", type=int, default=256, show_default=True, help="Samples per HDF5 shard.")(f)
-    if size:
-        f = click.option("--size", default="320", show_default=True, help="Stored image size, N or WxH (paper: 320).")(
-            f
-        )
-    f = click.option(
-        "--color/--gray", default=False, show_default=True, help="Store RGB instead of grayscale (paper: grayscale)."
-    )(f)
-    return f
+def _color_option(config):
+    return config_option(
+        "--color/--gray", config=config, key="color", help="Store RGB instead of grayscale (paper: grayscale)."
+    )
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("input_dir", metavar="INPUT", type=click.Path(file_okay=False, path_type=str))
 @click.argument("out", type=click.Path(path_type=str))
-@click.option(
-    "--k", "k", type=int, default=5, show_default=True, help="Perspective views per fisheye image (paper: 5)."
+@config_option(
+    "--k", "k", config=PerspectivesConfig, key="k", type=int, help="Perspective views per fisheye image (paper: 5)."
 )
-@click.option(
+@config_option(
     "--seed",
+    config=PerspectivesConfig,
+    key="seed",
     type=int,
-    default=0,
-    show_default=True,
     help="Seed of every draw (per sample: default_rng([seed, index])).",
 )
-@click.option(
+@config_option(
     "--split",
+    config=PerspectivesConfig,
+    key="split",
     type=click.Choice(["all", "train", "test"]),
-    default="all",
-    show_default=True,
     help="Which part of the split by source location to make.",
 )
-@click.option(
+@config_option(
     "--test-fraction",
+    config=PerspectivesConfig,
+    key="test_fraction",
     type=float,
-    default=0.0,
-    show_default=True,
     help="Fraction of source locations in the test split.",
 )
-@click.option(
+@config_option(
     "--max-images",
+    config=PerspectivesConfig,
+    key="max_images",
     type=int,
-    default=0,
-    show_default=True,
     help="Keep this many images of the split (seeded choice; 0 = all).",
 )
 @click.option(
@@ -104,33 +68,26 @@ def _slicing(f, size: bool = True):
     type=click.Choice(["default", "extreme"]),
     default="default",
     show_default=True,
-    help="Homography ranges (extreme: the paper's extreme homographies).",
+    help="Homography ranges (extreme: the paper's extreme homographies); --config and the options refine them.",
 )
 @click.option(
     "--config",
     "config_file",
     type=click.Path(dir_okay=False, path_type=str),
     default=None,
-    help="TOML/JSON overrides of the config (e.g. [homography] trans_x = [-1, 1]).",
+    help="TOML/JSON overrides of the config (e.g. [homography] trans_x = [-1, 1]); the options given override it.",
 )
-@_slicing
-def sample_perspectives(
-    input_dir,
-    out,
-    k,
-    seed,
-    split,
-    test_fraction,
-    max_images,
-    preset,
-    config_file,
-    size,
-    color,
-    samples_per_shard,
-    workers,
-    shard_index,
-    num_shards,
-):
+@config_option(
+    "--size",
+    config=PerspectivesConfig,
+    key="size",
+    to_config=lambda v: {"size": list(parse_size(v)), "homography.size": list(parse_size(v))},
+    show=format_size,
+    help="Stored size of the fisheye image and of each view, N or WxH (paper: 320).",
+)
+@_color_option(PerspectivesConfig)
+@set_options(samples_per_shard=256)
+def sample_perspectives(input_dir, out, preset, config_file, samples_per_shard, workers, shard_index, num_shards, **_):
     """Sample K perspective views per fisheye image into a hybrid shard set.
 
     INPUT is a fisheye folder (images + camera.json + manifest.jsonl, as made by
@@ -148,39 +105,34 @@ def sample_perspectives(
     """
     from hybridpoint.geometry.homography import homography_preset
 
-    w, h = parse_size(size)
-    if k < 1:
-        raise InputError(f"--k: must be >= 1, got {k}")
-    hcfg = merge(homography_preset(preset), {"size": [w, h]}, "--size")
-    cfg = PerspectivesConfig(
-        seed=seed,
-        k=k,
-        size=(w, h),
-        color=color,
-        split=split,
-        test_fraction=test_fraction,
-        max_images=max_images,
-        homography=hcfg,
-    )
-    if config_file:
-        cfg = from_file(cfg, config_file)
+    base = PerspectivesConfig(homography=homography_preset(preset))
+    cfg = resolve(base, config_file, given_flags())
     index = make_hybrid_set(
-        input_dir, out, cfg, samples_per_shard, workers, shard_index, num_shards, facts={"generator": _command_line()}
+        input_dir, out, cfg, samples_per_shard, workers, shard_index, num_shards, facts={"generator": command_line()}
     )
-    _report(out, index, f"fisheye images x {cfg.k} views")
+    report(out, index, f"fisheye images x {cfg.k} views")
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("input_dir", metavar="DIR", type=click.Path(file_okay=False, path_type=str))
 @click.argument("out", type=click.Path(path_type=str))
-@click.option(
+@config_option(
     "--crop/--stretch",
-    default=True,
-    show_default=True,
+    config=ImagesConfig,
+    key="crop",
     help="Centre-crop to the stored aspect before resizing, or stretch.",
 )
-@_slicing
-def pack_images(input_dir, out, crop, size, color, samples_per_shard, workers, shard_index, num_shards):
+@config_option(
+    "--size",
+    config=ImagesConfig,
+    key="size",
+    to_config=lambda v: {"size": list(parse_size(v))},
+    show=format_size,
+    help="Stored image size, N or WxH (paper: 320).",
+)
+@_color_option(ImagesConfig)
+@set_options(samples_per_shard=256)
+def pack_images(input_dir, out, samples_per_shard, workers, shard_index, num_shards, **_):
     """Pack the perspective photos under DIR (recursive) into an images shard set.
 
     For Homographic Adaptation (pseudo-labels on real perspective images).
@@ -189,29 +141,50 @@ def pack_images(input_dir, out, crop, size, color, samples_per_shard, workers, s
     Example:
       hybrid-datagen pack-images data/coco/val2017 runs/coco-images --size 320
     """
-    cfg = ImagesConfig(size=parse_size(size), color=color, crop=crop)
+    cfg = resolve(ImagesConfig(), None, given_flags())
     index = make_images_set(
-        input_dir, out, cfg, samples_per_shard, workers, shard_index, num_shards, facts={"generator": _command_line()}
+        input_dir, out, cfg, samples_per_shard, workers, shard_index, num_shards, facts={"generator": command_line()}
     )
-    _report(out, index, "images")
+    report(out, index, "images")
 
 
-def _native_or_size(value: str | None, option: str):
-    return () if value in (None, "", "native") else parse_size(value, option=option)
+def _native_or_size(value: str, option: str) -> list[int]:
+    return [] if value in ("", "native") else list(parse_size(value, option=option))
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("pairs", metavar="PAIRS.jsonl", type=click.Path(dir_okay=False, path_type=str))
 @click.argument("out", type=click.Path(path_type=str))
-@click.option("--fisheye-size", default="native", show_default=True, help="Stored fisheye size: native, N or WxH.")
-@click.option(
-    "--perspective-size", default="native", show_default=True, help="Stored perspective size: native, N or WxH."
+@config_option(
+    "--fisheye-size",
+    config=PairsConfig,
+    key="fisheye_size",
+    to_config=lambda v: {"fisheye_size": _native_or_size(v, "--fisheye-size")},
+    show=format_size,
+    help="Stored fisheye size: native, N or WxH.",
 )
-@click.option("--size", default=None, help="Both sizes at once, N or WxH (the paper's protocol: 320).")
-@functools.partial(_slicing, size=False)
-def pack_pairs(
-    pairs, out, fisheye_size, perspective_size, size, color, samples_per_shard, workers, shard_index, num_shards
-):
+@config_option(
+    "--perspective-size",
+    config=PairsConfig,
+    key="perspective_size",
+    to_config=lambda v: {"perspective_size": _native_or_size(v, "--perspective-size")},
+    show=format_size,
+    help="Stored perspective size: native, N or WxH.",
+)
+@config_option(  # after the two above: --size wins over them
+    "--size",
+    config=PairsConfig,
+    key="fisheye_size",
+    to_config=lambda v: {
+        "fisheye_size": _native_or_size(v, "--size"),
+        "perspective_size": _native_or_size(v, "--size"),
+    },
+    show=lambda v: None,
+    help="Both sizes at once, N or WxH (the paper's protocol: 320).",
+)
+@_color_option(PairsConfig)
+@set_options(samples_per_shard=256)
+def pack_pairs(pairs, out, samples_per_shard, workers, shard_index, num_shards, **_):
     """Pack real calibrated fisheye/perspective pairs into a hybrid set (K = 1, H = R).
 
     Each line of PAIRS.jsonl: {"id", "fisheye", "perspective" (paths relative to the
@@ -227,14 +200,8 @@ def pack_pairs(
       hybrid-datagen pack-pairs data/evansdale/pairs.jsonl runs/evansdale               # native sizes
       hybrid-datagen pack-pairs data/evansdale/pairs.jsonl runs/evansdale-320 --size 320  # the paper's protocol
     """
-    if size is not None:
-        fisheye_size = perspective_size = size
-    cfg = PairsConfig(
-        fisheye_size=_native_or_size(fisheye_size, "--fisheye-size"),
-        perspective_size=_native_or_size(perspective_size, "--perspective-size"),
-        color=color,
-    )
+    cfg = resolve(PairsConfig(), None, given_flags())
     index = make_pairs_set(
-        pairs, out, cfg, samples_per_shard, workers, shard_index, num_shards, facts={"generator": _command_line()}
+        pairs, out, cfg, samples_per_shard, workers, shard_index, num_shards, facts={"generator": command_line()}
     )
-    _report(out, index, "pairs")
+    report(out, index, "pairs")

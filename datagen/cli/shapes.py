@@ -1,52 +1,67 @@
-"""`hybrid-datagen synthetic-shapes`: parse options, call datagen.shapes.make_shapes_set."""
+"""`hybrid-datagen synthetic-shapes`: parse options, call datagen.shapes.make_shapes_set.
+
+The config is ``ShapesConfig`` by ``hybridpoint.config.resolve``: its defaults, then
+``--config``, then the options given.
+"""
 
 from __future__ import annotations
 
 import click
 
-from datagen.shapes import PRIMITIVES, ShapesConfig, make_shapes_set
-from hybridpoint.cli.common import parse_size
-from hybridpoint.config import from_file
+from datagen.shapes import ShapesConfig, make_shapes_set
+from hybridpoint.cli.common import config_option, format_size, given_flags, parse_size
+from hybridpoint.config import resolve
 from hybridpoint.io import InputError
 
-from .perspectives import _command_line
+from .common import command_line, set_options
+
+
+def _size(value: str) -> dict:
+    w, h = parse_size(value)
+    return {"width": w, "height": h}
+
+
+def _primitives(value: str) -> dict:
+    return {"primitives": [p.strip() for p in value.split(",") if p.strip()]}
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("out", type=click.Path(path_type=str))
 @click.option("--count", type=int, required=True, help="Images in the whole set (paper: 2.4M).")
-@click.option("--size", default="320", show_default=True, help="Image size, N or WxH (paper: 320).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed (per sample: default_rng([seed, index])).")
-@click.option(
-    "--primitives", default=",".join(PRIMITIVES), show_default=True, help="Comma-separated subset, drawn in turn."
+@config_option(
+    "--size",
+    config=ShapesConfig,
+    key="width",
+    to_config=_size,
+    show=lambda w: format_size((ShapesConfig.width, ShapesConfig.height)),
+    help="Image size, N or WxH (paper: 320).",
 )
-@click.option("--clean", is_flag=True, help="Uniform backgrounds, no blur (for inspection and tests).")
+@config_option(
+    "--seed", config=ShapesConfig, key="seed", type=int, help="Seed (per sample: default_rng([seed, index]))."
+)
+@config_option(
+    "--primitives",
+    config=ShapesConfig,
+    key="primitives",
+    to_config=_primitives,
+    help="Comma-separated subset, drawn in turn.",
+)
+@config_option(
+    "--clean",
+    config=ShapesConfig,
+    key="clean",
+    is_flag=True,
+    help="Uniform backgrounds, no blur (for inspection and tests).",
+)
 @click.option(
     "--config",
     "config_file",
     type=click.Path(dir_okay=False, path_type=str),
     default=None,
-    help="TOML/JSON overrides of ShapesConfig (e.g. min_contrast = 50).",
+    help="TOML/JSON overrides of ShapesConfig (e.g. min_contrast = 45); the options given override it.",
 )
-@click.option("--samples-per-shard", type=int, default=1024, show_default=True, help="Samples per HDF5 shard.")
-@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes (same bytes for any number).")
-@click.option(
-    "--shard-index",
-    type=int,
-    default=0,
-    show_default=True,
-    help="This job's slice (0-based): it makes shards i with i % N == I.",
-)
-@click.option(
-    "--num-shards",
-    type=int,
-    default=1,
-    show_default=True,
-    help="Job-array size; run merge-index when all slices are done.",
-)
-def synthetic_shapes(
-    out, count, size, seed, primitives, clean, config_file, samples_per_shard, workers, shard_index, num_shards
-):
+@set_options(samples_per_shard=1024, slice_help="run merge-index when all slices are done")
+def synthetic_shapes(out, count, config_file, samples_per_shard, workers, shard_index, num_shards, **_):
     """Draw the synthetic-shapes detector pre-training set into a shapes shard set.
 
     Lines, polygons, ellipses, stars, checkerboards, stripes, cubes and Gaussian
@@ -65,18 +80,9 @@ def synthetic_shapes(
     """
     if count < 1:
         raise InputError(f"--count: must be >= 1, got {count}")
-    w, h = parse_size(size)
-    cfg = ShapesConfig(
-        seed=seed,
-        width=w,
-        height=h,
-        clean=clean,
-        primitives=tuple(p.strip() for p in primitives.split(",") if p.strip()),
-    )
-    if config_file:
-        cfg = from_file(cfg, config_file)
+    cfg = resolve(ShapesConfig(), config_file, given_flags())
     index = make_shapes_set(
-        out, cfg, count, samples_per_shard, workers, shard_index, num_shards, facts={"generator": _command_line()}
+        out, cfg, count, samples_per_shard, workers, shard_index, num_shards, facts={"generator": command_line()}
     )
     made = sum(e["count"] for e in index["shards"])
     more = "" if num_shards == 1 else f" (slice {shard_index} of {num_shards}; run merge-index when all are done)"

@@ -381,6 +381,20 @@ def test_cli_runs_and_reports(tree, tmp_path, capsys):
     assert "Example" in capsys.readouterr().out
 
 
+def test_cli_flags_given_beat_the_config_file(tree, tmp_path):
+    """One config path (issue 10): defaults, then --config, then only the flags given."""
+    root, _ = tree
+    cfg_file = tmp_path / "k.toml"
+    cfg_file.write_text('sampling = "stride"\nstride = 50\ntest_count = 3\nlink = false\nperspective = ""\n')
+    out = tmp_path / "out"
+    args = ("kitti360", root, out, "--config", cfg_file, "--stride", "25", "--cameras", "image_02")
+    assert datagen_exit(*args, "--held-out-fraction", "0.25") == 0  # 0.25: the default, given
+    cfg = json.loads((out / "config.json").read_text())["kitti360"]
+    assert (cfg["stride"], cfg["cameras"], cfg["held_out_fraction"]) == (25, ["image_02"], 0.25)  # the flags
+    assert (cfg["sampling"], cfg["test_count"], cfg["link"], cfg["perspective"]) == ("stride", 3, False, "")  # file
+    assert cfg["split_block"] == Kitti360Config.split_block  # neither
+
+
 def test_real_kitti360_calibration(shared_dir, tmp_path):
     """The real yaml files: camera.json carries KITTI-360's MEI numbers (data README)."""
     root = tmp_path / "k"
