@@ -25,7 +25,7 @@ from torch import nn
 from ..geometry.warp import down_coords, upsample
 from ..io import InputError, atomic_path
 from .aliked import AlikedNet, aliked_config, detect
-from .inference import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, _strip_prefixes, _to_float_image
+from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, strip_prefixes, to_float_image
 
 
 @dataclass
@@ -101,7 +101,7 @@ class HybridAliked(nn.Module):
             inf = _inference_config(ckpt.get("inference"))
         except InputError as e:
             raise InputError(f"{path}: {e}") from None
-        state = {k: v.float() if v.is_floating_point() else v for k, v in _strip_prefixes(ckpt["model"]).items()}
+        state = {k: v.float() if v.is_floating_point() else v for k, v in strip_prefixes(ckpt["model"]).items()}
         try:
             net.load_state_dict(state, strict=True)
         except RuntimeError as e:
@@ -157,7 +157,7 @@ class HybridAliked(nn.Module):
         self.net.eval()
         out = []
         for i, (im, fl) in enumerate(zip(imgs, flags)):
-            t = _to_float_image(im, f"images[{i}]")[0].cpu().numpy()
+            t = to_float_image(im, f"images[{i}]")[0].cpu().numpy()
             s = inf.fisheye_scale if fl else inf.perspective_scale
             x = torch.from_numpy(np.ascontiguousarray(upsample(t, s)))[None, None].to(self.device)
             fmap, score = self.net.dense(x)

@@ -19,26 +19,17 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..io import InputError, atomic_path
+from .checkpoint import (  # noqa: F401  (CHECKPOINT_*, shipped_checkpoint: re-exported, importers use them here)
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    SHIPPED_NAME,
+    shipped_checkpoint,
+    strip_prefixes,
+    to_float_image,
+)
 from .net import HybridPointNet, build_model
 from .postprocess import logits_to_heatmap, sample_descriptors, select_keypoints
 from .presets import CELL, ModelConfig, model_config
-
-CHECKPOINT_FORMAT = "hybridpoint-checkpoint"
-CHECKPOINT_VERSION = 1
-_WRAPPER_PREFIXES = ("module.", "_orig_mod.")
-
-
-SHIPPED_NAME = "hybridpoint-aliked-n16.pt"
-
-
-def shipped_checkpoint() -> Path:
-    """The shipped model's checkpoint: ``hybridpoint/weights/hybridpoint-aliked-n16.pt`` (package data)."""
-    path = Path(__file__).resolve().parent.parent / "weights" / SHIPPED_NAME
-    if not path.is_file():
-        raise InputError(
-            f"{path}: the shipped model is missing from this install (reinstall hybridpoint, or pass a checkpoint)"
-        )
-    return path
 
 
 def checkpoint_dict(net: HybridPointNet, **extra) -> dict:
@@ -82,50 +73,6 @@ def read_checkpoint(path: str | Path, trusted: bool = False) -> dict:
         if not isinstance(ckpt.get(key), dict):
             raise InputError(f"{path}: checkpoint has no {key!r} dict")
     return ckpt
-
-
-def _strip_prefixes(state: dict) -> dict:
-    out = {}
-    for k, v in state.items():
-        changed = True
-        while changed:
-            changed = False
-            for p in _WRAPPER_PREFIXES:
-                if k.startswith(p):
-                    k, changed = k[len(p) :], True
-        out[k] = v
-    return out
-
-
-def _to_float_image(img, where: str) -> torch.Tensor:
-    """One image -> (1, H, W) float32 tensor in [0, 1]."""
-    if isinstance(img, torch.Tensor):
-        t = img.detach()
-        if t.ndim == 3 and t.shape[0] == 1:
-            t = t[0]
-    else:
-        a = np.asarray(img)
-        if a.ndim == 3 and a.shape[-1] == 1:
-            a = a[..., 0]
-        if a.ndim != 2:
-            raise InputError(f"{where}: expected a grayscale (H, W) image, got shape {a.shape}")
-        if a.dtype == np.uint8:
-            t = torch.from_numpy(a.astype(np.float32) / 255.0)
-        elif np.issubdtype(a.dtype, np.floating):
-            t = torch.from_numpy(a.astype(np.float32))
-        else:
-            raise InputError(f"{where}: expected uint8 or float (in [0, 1]) pixels, got {a.dtype}")
-    if t.ndim != 2:
-        raise InputError(f"{where}: expected a grayscale (H, W) image, got shape {tuple(t.shape)}")
-    if not t.is_floating_point():
-        t = t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
-    if t.shape[0] < 1 or t.shape[1] < 1:
-        raise InputError(f"{where}: empty image {tuple(t.shape)}")
-    t = t.float()
-    lo, hi = float(t.min()), float(t.max())
-    if lo < 0 or hi > 1 or hi != hi:
-        raise InputError(f"{where}: float pixels must lie in [0, 1], got [{lo:g}, {hi:g}] (pass uint8 for 0..255)")
-    return t[None]
 
 
 class HybridPoint(nn.Module):
@@ -174,7 +121,7 @@ class HybridPoint(nn.Module):
         except InputError as e:
             raise InputError(f"{path}: {e}") from None
         net = HybridPointNet(cfg)
-        state = _strip_prefixes(ckpt["model"])
+        state = strip_prefixes(ckpt["model"])
         missing, unexpected = _state_mismatch(net, state)
         if missing or unexpected:
             raise InputError(
@@ -277,11 +224,11 @@ class HybridPoint(nn.Module):
         if isinstance(images, torch.Tensor) and images.ndim == 4:
             if images.shape[1] != 1:
                 raise InputError(f"images: expected (B, 1, H, W), got {tuple(images.shape)}")
-            imgs = [_to_float_image(images[i], f"images[{i}]") for i in range(images.shape[0])]
+            imgs = [to_float_image(images[i], f"images[{i}]") for i in range(images.shape[0])]
         elif isinstance(images, (list, tuple)):
-            imgs = [_to_float_image(im, f"images[{i}]") for i, im in enumerate(images)]
+            imgs = [to_float_image(im, f"images[{i}]") for i, im in enumerate(images)]
         else:
-            imgs = [_to_float_image(images, "image")]
+            imgs = [to_float_image(images, "image")]
         if valid_masks is None:
             masks = [None] * len(imgs)
         else:

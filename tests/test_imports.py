@@ -1,4 +1,5 @@
-"""The datagen import graph is acyclic, the cube-map code imports downward from its leaf
+"""The project's import graph is acyclic (imports inside functions count, so a cycle cannot
+hide behind a lazy import), the cube-map code imports downward from its leaf
 (datagen/faces.py), and no library module imports a CLI module (issue 10)."""
 
 from __future__ import annotations
@@ -10,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("hybridpoint", "datagen", "pipelines")
 
 
 def module_name(path: Path) -> str:
@@ -39,8 +41,8 @@ def imports(path: Path) -> set[str]:
     return out
 
 
-def graph(root: str) -> dict[str, set[str]]:
-    files = {module_name(p): p for p in (REPO / root).rglob("*.py")}
+def graph(*roots: str) -> dict[str, set[str]]:
+    files = {module_name(p): p for root in roots for p in (REPO / root).rglob("*.py")}
     return {m: {i for i in imports(p) if i in files and i != m} for m, p in files.items()}
 
 
@@ -64,6 +66,23 @@ def find_cycle(g: dict[str, set[str]]) -> list[str] | None:
         if m not in state and (c := visit(m)):
             return c
     return None
+
+
+def test_find_cycle_finds_a_planted_cycle():
+    g = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert find_cycle(g) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_the_project_has_no_import_cycle():
+    g = graph(*PACKAGES)
+    # every package is in the graph, and lazy imports are seen (methods builds learned lazily)
+    assert {"hybridpoint.shards.format", "hybridpoint.geometry.cameras.base", "datagen.faces", "pipelines.demo"} <= set(
+        g
+    )
+    assert "hybridpoint.eval.learned" in g["hybridpoint.eval.methods"]
+    cycle = find_cycle(g)
+    assert cycle is None, " -> ".join(cycle)
 
 
 def test_datagen_has_no_import_cycle():
