@@ -26,7 +26,14 @@ REPO = HERE.parent
 # script -> the arguments of the quick run (--full: none, the script's defaults)
 QUICK: dict[str, list[str]] = {
     "cubemap2fisheye": ["--repeat", "10"],
-    "sample_perspectives": ["--images", "8", "--rounds", "2", "--reader-passes", "1", "--steps", "2"],
+    "sample_perspectives": [
+        *("--images", "8", "--rounds", "2", "--reader-passes", "1", "--steps", "2"),
+        *("--scaling-images", "48", "--loop-seconds", "0.3"),
+    ],
+    "datagen_chain": [
+        *("--locations", "4", "--face-size", "540", "--shapes", "100"),
+        *("--samples-per-shard", "2", "--rounds", "1", "--loop-seconds", "0.3"),
+    ],
     "synthetic_shapes": ["--count", "400", "--size", "160"],
     "descriptor_loss": ["--size", "160", "--reps", "2"],
     "adaptation": ["--images", "2", "--size", "160", "--num-homographies", "20", "--repeats", "1"],

@@ -1,27 +1,37 @@
-"""sample-perspectives throughput: generation vs PNG decoding, and the reader vs training.
+"""sample-perspectives throughput: generation vs PNG decoding, 2-worker scaling, and the reader vs training.
 
 Measured in one run, on one input fisheye folder (made here from the shared cube maps,
 or from smooth noise when they are absent):
 
 1. decode: cv2.imread (grayscale) of every input PNG: the baseline generation is bounded by;
-2. the per-sample function alone (decode, resize, K views), shard writing alone, then
-   generation: ``make_hybrid_set`` (K views per fisheye image, rejection sampling, one
-   remap per view, HDF5 shards with deflate) with workers = 1 and 2, in fisheye samples
-   per second and as the ratio of its time to the decode time (goal <= 2 per worker);
-3. reader: ``HybridDataset`` samples per second (reading and decompressing every array),
+2. the per-sample function alone (decode, resize, K views), shard writing alone, the
+   deflate (zlib level 1) of the stored arrays alone, then generation:
+   ``make_hybrid_set`` (K views per fisheye image, rejection sampling, one remap per
+   view, HDF5 shards with deflate) with workers = 1 and 2, in fisheye samples per second
+   and as the ratio of its time to the decode time (goal <= 2 per worker). The shard
+   format fixes deflate level 1 of the stored images, so decode + that deflate is a
+   floor no change that keeps the bytes can go below; it is printed beside the ratio;
+3. scaling: generation with workers = 1 and 2 on a larger set (``--scaling-images``,
+   the same PNGs listed again) against the machine's own 2-process scaling, a plain
+   CPU-bound loop in 1 and 2 processes (bench/_machine.py) timed in the same round;
+   printed as (our 2-worker speedup) / (the machine's), goal >= 0.9, with the pool
+   start-up (spawn + imports, timed alone) included and taken out; the RATIO line takes
+   it out (a real set of thousands of images amortises it) and names the other value;
+4. reader: ``HybridDataset`` samples per second (reading and decompressing every array),
    against what the tiny training config consumes: a forward + backward pass of the
    ``tiny`` model over a batch of fisheye + K views at --size (measured here on
    --device), or the samples/s given with --consumption (e.g. measured on the training
    GPU). Goal >= 20x.
 
 The machine may be shared: the measurements run in --rounds interleaved rounds (decode,
-sampler, writer, workers = 1, workers = 2, a bare pool start-up in each), every ratio is taken within its
-round and the medians are printed, with the load average before and after. Besides wall
-time, CPU time is given (this process and its reaped pool workers, all threads): the
-CPU-time ratio does not depend on how busy the other cores are. OpenCV runs one thread
-(cv2.setNumThreads(1)), so workers = 1 uses one core like the decode baseline. On a
-machine whose cores are already busy (load average >= its CPU count) workers = 2 cannot
-run faster than workers = 1: compare its CPU ratio (less the pool start-up) instead.
+sampler, writer, deflate, workers = 1, workers = 2, a bare pool start-up, the machine loop
+and the scaling pair in each), every ratio is taken within its round and the medians are
+printed, with the load average before and after. Besides wall time, CPU time is given
+(this process and its reaped pool workers, all threads): the CPU-time ratio does not
+depend on how busy the other cores are. OpenCV runs one thread (cv2.setNumThreads(1)),
+so workers = 1 uses one core like the decode baseline. On a machine whose cores are
+already busy (load average >= its CPU count) neither workers = 2 nor the machine loop can
+scale: the scaling ratio then compares two numbers near 1.
 
 \b
 Example:
@@ -38,15 +48,18 @@ import shutil
 import statistics
 import tempfile
 import time
+import zlib
 from pathlib import Path
 
 import cv2
 import numpy as np
+from _machine import loop_size, machine_times  # bench/_machine.py: the machine's own scaling
 from _ratio import report  # bench/_ratio.py: the line make bench collects
 
 from datagen.perspectives import PerspectivesConfig, make_hybrid_set
 from hybridpoint.geometry.cameras import fisheye_like, save_camera
 from hybridpoint.geometry.homography import HomographyConfig
+from hybridpoint.shards.format import GZIP_LEVEL
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("HYBRIDPOINT_SHARED", REPO.parent / "shared"))
@@ -87,6 +100,25 @@ def timed(fn) -> tuple[float, float]:
     c, t = _cpu(), time.perf_counter()
     fn()
     return time.perf_counter() - t, _cpu() - c
+
+
+def list_again(folder: Path, big: Path, n: int) -> None:
+    """A fisheye folder of n entries that lists the PNGs of ``folder`` again (symlinks; ids fe00000..)."""
+    big.mkdir()
+    pngs = sorted(folder.glob("fe*.png"))
+    lines = []
+    for i in range(n):
+        (big / f"fe{i:05d}.png").symlink_to(pngs[i % len(pngs)])
+        lines.append(json.dumps({"image": f"fe{i:05d}.png", "source": f"loc{i % 9}"}))
+    shutil.copy(folder / "camera.json", big / "camera.json")
+    (big / "manifest.jsonl").write_text("\n".join(lines) + "\n")
+
+
+def deflate_all(samples: list[dict]) -> None:
+    """zlib level 1 of each sample's stored images, one buffer per shard chunk (what the HDF5 filter compresses)."""
+    for s in samples:
+        for name in ("fisheye/image", "perspective/image"):
+            zlib.compress(np.ascontiguousarray(s[name]).tobytes(), GZIP_LEVEL)
 
 
 def decode_all(folder: Path) -> None:
@@ -193,6 +225,10 @@ def main():
     ap.add_argument("--k", type=int, default=5)
     ap.add_argument("--size", type=int, default=320, help="stored fisheye and view size")
     ap.add_argument("--samples-per-shard", type=int, default=8)
+    ap.add_argument(
+        "--scaling-images", type=int, default=96, help="fisheye images of the set timed with workers = 1 and 2"
+    )
+    ap.add_argument("--loop-seconds", type=float, default=0.5, help="length of one machine-scaling loop")
     ap.add_argument("--rounds", type=int, default=5, help="interleaved measurement rounds (medians printed)")
     ap.add_argument("--reader-passes", type=int, default=2)
     ap.add_argument("--consumption", type=float, default=None, help="samples/s the training consumes (skip measuring)")
@@ -210,8 +246,15 @@ def main():
         cfg = PerspectivesConfig(
             k=args.k, size=(args.size, args.size), homography=HomographyConfig(size=(args.size, args.size))
         )
+        list_again(tmp / "fe", tmp / "fe-big", args.scaling_images)
         sampler, _ = sampler_for(tmp / "fe", cfg)
         samples = [sampler(i) for i in range(n)]
+        spin_n = loop_size(args.loop_seconds)
+        spin = {}
+
+        def machine():
+            spin["t1"], spin["t2"] = machine_times(spin_n, 2)
+
         load0 = os.getloadavg()
         print(
             f"input: {n} fisheye PNGs {args.input_size}x{args.input_size}; K = {args.k}; "
@@ -222,17 +265,24 @@ def main():
             "decode": lambda: decode_all(tmp / "fe"),
             "sampler": lambda: [sampler(i) for i in range(n)],
             "writer": lambda: write_all(samples, tmp / "w", args.samples_per_shard),
+            "deflate": lambda: deflate_all(samples),
             "workers1": lambda: generate(tmp / "fe", tmp / "set1", cfg, args.samples_per_shard, 1),
             "workers2": lambda: generate(tmp / "fe", tmp / "set2", cfg, args.samples_per_shard, 2),
             "startup2": lambda: pool_startup(2),
+            "machine": machine,
+            "scale1": lambda: generate(tmp / "fe-big", tmp / "big1", cfg, args.samples_per_shard, 1),
+            "scale2": lambda: generate(tmp / "fe-big", tmp / "big2", cfg, args.samples_per_shard, 2),
         }
         wall = {k: [] for k in stages}
         cpu = {k: [] for k in stages}
+        loops = {"t1": [], "t2": []}
         for _ in range(args.rounds):
             for k, fn in stages.items():
                 w, c = timed(fn)
                 wall[k].append(w)
                 cpu[k].append(c)
+            loops["t1"].append(spin["t1"])
+            loops["t2"].append(spin["t2"])
         med = statistics.median
 
         def ratio(k, of):
@@ -243,7 +293,11 @@ def main():
             f"({1e3 * med(wall['decode']) / n:.2f} ms/image, "
             f"CPU {1e3 * med(cpu['decode']) / n:.2f} ms)"
         )
-        for k, label in (("sampler", "sample function alone    "), ("writer", "write shards alone       ")):
+        for k, label in (
+            ("sampler", "sample function alone    "),
+            ("writer", "write shards alone       "),
+            ("deflate", "  of it: deflate alone   "),
+        ):
             print(
                 f"{label}: {n / med(wall[k]):8.1f} samples/s ({1e3 * med(wall[k]) / n:.2f} ms/sample)   "
                 f"time / decode time = {ratio(k, wall):5.2f}  (CPU {ratio(k, cpu):5.2f})"
@@ -255,12 +309,37 @@ def main():
                 f"time / decode time = {ratio(k, wall):5.2f}  (per worker: {w * ratio(k, wall):5.2f}; "
                 f"CPU {ratio(k, cpu):5.2f}; goal <= 2)"
             )
+        floor = med([(d + z) / d for d, z in zip(cpu["decode"], cpu["deflate"])])
+        print(
+            f"  floor: decode + deflate of the stored images (level {GZIP_LEVEL}, fixed by the shard format) = "
+            f"{floor:5.2f} x decode (CPU): no change that keeps the bytes goes below it"
+        )
         st = med(wall["startup2"])
         net = med([(a - b) / d for a, b, d in zip(wall["workers2"], wall["startup2"], wall["decode"])])
         net_cpu = med([(a - b) / d for a, b, d in zip(cpu["workers2"], cpu["startup2"], cpu["decode"])])
         print(
             f"  workers = 2 less the pool start-up ({st:.2f} s, spawn + imports, measured alone): "
             f"time / decode time = {net:5.2f}  (per worker: {2 * net:5.2f}; CPU {net_cpu:5.2f})"
+        )
+        m = args.scaling_images
+        machine_x = [a / b for a, b in zip(loops["t1"], loops["t2"])]
+        ours_x = [a / b for a, b in zip(wall["scale1"], wall["scale2"])]
+        ours_net = [a / max(b - c, 1e-9) for a, b, c in zip(wall["scale1"], wall["scale2"], wall["startup2"])]
+        scaling = med([o / x for o, x in zip(ours_x, machine_x)])
+        scaling_net = med([o / x for o, x in zip(ours_net, machine_x)])
+        print(
+            f"scaling, {m} images ({-(-m // args.samples_per_shard)} shards): "
+            f"workers = 1 {m / med(wall['scale1']):6.1f}, "
+            f"workers = 2 {m / med(wall['scale2']):6.1f} samples/s: speedup {med(ours_x):4.2f}x "
+            f"({med(ours_net):4.2f}x less the pool start-up)"
+        )
+        print(
+            f"  machine: a pure-Python loop of {med(loops['t1']) / 2:.2f} s in 1 process twice vs in 2 processes: "
+            f"{med(machine_x):4.2f}x (process start-up excluded)"
+        )
+        print(
+            f"  our 2-worker speedup / the machine's = {scaling:5.2f} ({scaling_net:5.2f} less the pool start-up; "
+            f"goal >= 0.9)"
         )
         load1 = os.getloadavg()
         print(
@@ -285,6 +364,13 @@ def main():
             ratio("workers1", wall),
             f"generation time over PNG decode time, {args.input_size} px inputs, 1 worker",
             "<= 2",
+        )
+        report(
+            "sample-perspectives-scaling",
+            scaling_net,
+            f"2-worker speedup over the machine's 2-process speedup (a CPU loop), {m} images, pool start-up "
+            f"({st:.2f} s) taken out (with it: {scaling:.2f})",
+            ">= 0.9",
         )
         report("shard-reader", rate / used, "reader samples/s over a training step's consumption", ">= 20")
 

@@ -400,6 +400,23 @@ def _phase_weights(step: int) -> tuple[tuple[float, float, float, float], ...]:
     return tuple(out)
 
 
+@functools.lru_cache(maxsize=8)
+def _phase_kernels(step: int) -> tuple[np.ndarray, ...]:
+    """``_phase_weights`` as read-only (1, 4) float32 kernels for cv2.sepFilter2D."""
+    out = []
+    for w in _phase_weights(step):
+        k = np.array(w, np.float32)[None]
+        k.setflags(write=False)
+        out.append(k)
+    return tuple(out)
+
+
+_ONE = np.ones((1, 1), np.float32)  # the identity kernel of the other axis
+_ONE.setflags(write=False)
+# (x, y) float32 pairs are moved as one 8-byte word (exact: a bit copy) when phases interleave
+_PAIR = {(): np.uint32, (2,): np.uint64}
+
+
 def _interleave_phases(g: np.ndarray, step: int, n: int, axis: int) -> np.ndarray:
     """Catmull-Rom upsampling of nodes g (ny, nx, 2) float32 along ``axis`` (1 = x, 0 = y) to n pixels.
 
@@ -408,24 +425,37 @@ def _interleave_phases(g: np.ndarray, step: int, n: int, axis: int) -> np.ndarra
     q .. q + 3), the phases interleaved. A NaN node makes every pixel whose 4-node kernel
     touches it NaN (0 * NaN = NaN); a zero-weight node only meets pixels that sit on a
     node, whose value is that exact node anyway.
+
+    Along y each phase is filtered straight into its rows of the output (``dst``: rows
+    ``p, p + step, ...``); along x the phase's columns are copied in as whole (x, y)
+    pairs. Neither changes a bit of the result: the same filter calls, bit copies.
     """
     import cv2
 
     q = -(-n // step)
-    one = np.ones((1, 1), np.float32)
+    kernels = _phase_kernels(step)
     if axis == 1:
         out = np.empty((g.shape[0], q, step) + g.shape[2:], np.float32)
-    else:
-        out = np.empty((q, step) + g.shape[1:], np.float32)
-    for p, w in enumerate(_phase_weights(step)):
-        k = np.array(w, np.float32)[None]
-        if axis == 1:
-            out[:, :, p] = cv2.sepFilter2D(g, cv2.CV_32F, k, one, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)[:, :q]
-        else:
-            out[:, p] = cv2.sepFilter2D(g, cv2.CV_32F, one, k, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)[:q]
-    if axis == 1:
+        pair = _PAIR.get(g.shape[2:])
+        for p, k in enumerate(kernels):
+            r = cv2.sepFilter2D(g, cv2.CV_32F, k, _ONE, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)[:, :q]
+            if pair is None:
+                out[:, :, p] = r
+            else:
+                np.copyto(out[:, :, p].view(pair), r.view(pair))
         return np.ascontiguousarray(out.reshape((g.shape[0], q * step) + g.shape[2:])[:, :n])
-    return out.reshape((q * step,) + g.shape[1:])[:n]
+    m = g.shape[0]
+    if m < q:
+        raise ValueError(f"_interleave_phases: {m} nodes cannot make {n} pixels at step {step}")
+    # rows q * step + p of the table are row q of phase p's output: the output as (rows, step, ...)
+    # so that phase p's rows form one strided image that sepFilter2D writes into
+    out = np.empty((m, step) + g.shape[1:], np.float32)
+    for p, k in enumerate(kernels):
+        dst = out[:m, p]
+        r = cv2.sepFilter2D(g, cv2.CV_32F, _ONE, k, dst=dst, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)
+        if r is not dst and not np.shares_memory(r, out):  # the binding made its own array
+            out[:m, p] = r
+    return out.reshape((-1,) + g.shape[1:])[:n]
 
 
 @functools.lru_cache(maxsize=16)

@@ -12,7 +12,6 @@ array writes ``index.part-<I>-of-<N>.json`` instead and ``merge_index`` turns th
 from __future__ import annotations
 
 import os
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -282,8 +281,8 @@ def _run_jobs(todo: list, workers: int, start_method: str, entries: dict, total:
                 now = counter.value
                 bar.update(now - seen)
                 seen = now
-                if pending:
-                    time.sleep(0.05)
+                if pending:  # block on a shard (not sleep): the end of the run is seen at once
+                    next(iter(pending.values())).wait(0.05)
     finally:
         bar.close()
 

@@ -283,3 +283,37 @@ def test_table_check_is_sound_against_the_four_tap_rule():
     # entries well inside (1 px from every invalid tap) are accepted
     inner = np.argwhere(hg.support_mask(cam, 3.0))[:, ::-1].astype(np.float32)
     assert hg.table_valid(inner[None] + np.float32(0.3), rounded)
+
+
+def _interleave_reference(g, step, n, axis):
+    # the polyphase interpolation written plainly: one sepFilter2D per phase, results sliced and assigned
+    import cv2
+
+    q = -(-n // step)
+    one = np.ones((1, 1), np.float32)
+    out = np.empty((g.shape[0], q, step) + g.shape[2:] if axis == 1 else (q, step) + g.shape[1:], np.float32)
+    for p, w in enumerate(hg._phase_weights(step)):
+        k = np.array(w, np.float32)[None]
+        if axis == 1:
+            out[:, :, p] = cv2.sepFilter2D(g, cv2.CV_32F, k, one, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)[:, :q]
+        else:
+            out[:, p] = cv2.sepFilter2D(g, cv2.CV_32F, one, k, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)[:q]
+    if axis == 1:
+        return out.reshape((g.shape[0], q * step) + g.shape[2:])[:, :n]
+    return out.reshape((q * step,) + g.shape[1:])[:n]
+
+
+@pytest.mark.parametrize("step", [2, 4, 8])
+def test_table_interpolation_is_bit_exact(step):
+    # the phases written in place (y) and moved as (x, y) words (x) give the very bits of the plain version,
+    # NaN nodes included, with and without a channel axis and for sizes that are not multiples of step
+    rng = np.random.default_rng(step)
+    for _ in range(40):
+        w, h = (int(v) for v in rng.integers(3, 90, 2))
+        for shape in ((-(-h // step) + 3, -(-w // step) + 3, 2), (-(-h // step) + 3, -(-w // step) + 3)):
+            g = (rng.normal(size=shape) * 100).astype(np.float32)
+            g[rng.random(shape) < 0.02] = np.nan
+            want = _interleave_reference(_interleave_reference(g, step, w, 1), step, h, 0)
+            got = hg._interleave_phases(hg._interleave_phases(g, step, w, 1), step, h, 0)
+            assert got.shape == want.shape and got.dtype == np.float32
+            assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
