@@ -11,7 +11,6 @@ only recomputes the metrics. Outputs: ``results.json``, ``report.md``,
 from __future__ import annotations
 
 import hashlib
-import io
 import math
 import re
 from dataclasses import dataclass, field
@@ -115,16 +114,14 @@ class FeatureCache:
                 if len(counts) == len(images):
                     return _split(z["keypoints"], z["scores"], z["descriptors"], counts)
         feats = self._extract(images, fisheye or [False] * len(images))
-        buf = io.BytesIO()
-        np.savez(
-            buf,
-            keypoints=np.concatenate([f.keypoints for f in feats]),
-            scores=np.concatenate([f.scores for f in feats]),
-            descriptors=np.concatenate([f.descriptors for f in feats]),
-            counts=np.array([len(f.keypoints) for f in feats], np.int64),
-        )
-        with atomic_path(p) as tmp:
-            tmp.write_bytes(buf.getvalue())
+        with atomic_path(p) as tmp, open(tmp, "wb") as fh:  # straight to the file: no copies of a chunk in memory
+            np.savez(
+                fh,
+                keypoints=np.concatenate([f.keypoints for f in feats]),
+                scores=np.concatenate([f.scores for f in feats]),
+                descriptors=np.concatenate([f.descriptors for f in feats]),
+                counts=np.array([len(f.keypoints) for f in feats], np.int64),
+            )
         return feats
 
     def _extract(self, images: list[np.ndarray], fisheye: list[bool]) -> list[Features]:
@@ -168,7 +165,7 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
     cfg = cfg or EvalConfig()
     out_dir = Path(out_dir)
     specs = parse_methods(cfg.methods, cfg.checkpoint or None)
-    ss = ShardSet(set_dir, kind="hybrid")
+    ss = ShardSet(set_dir, kind="hybrid", max_open=1)  # read in order: one open shard bounds the memory
     n = len(ss) if cfg.limit <= 0 else min(cfg.limit, len(ss))
     if n == 0:
         raise InputError(f"{set_dir}: the set has no samples")

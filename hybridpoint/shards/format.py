@@ -224,3 +224,15 @@ def h5():
     import h5py
 
     return h5py
+
+
+def open_for_reading(path):
+    """An HDF5 file (a shard or a label file) opened read-only with the chunk cache off.
+
+    Readers here read whole samples, and a sample is one chunk per dataset, so HDF5's
+    chunk cache never saves a decompression; it only holds memory: HDF5 2.0's default
+    (8 MiB and 8191 slots per open dataset) kept about 19 MB per open 320x320 hybrid
+    shard, and ``ShardSet`` keeps up to 64 shards open in each reading process
+    (tests/robustness/test_soak.py checks it).
+    """
+    return h5().File(path, "r", rdcc_nbytes=0, rdcc_nslots=1)

@@ -22,7 +22,18 @@ from typing import Any
 import numpy as np
 
 from ..io import InputError, read_json, sha256_file
-from .format import FORMAT, INDEX, PART_GLOB, SET_FORMAT, SHARD_KINDS, VERSION, h5, kind_spec, shard_name
+from .format import (
+    FORMAT,
+    INDEX,
+    PART_GLOB,
+    SET_FORMAT,
+    SHARD_KINDS,
+    VERSION,
+    h5,
+    kind_spec,
+    open_for_reading,
+    shard_name,
+)
 
 
 def read_index(set_dir: str | os.PathLike) -> dict:
@@ -102,6 +113,9 @@ class ShardSet:
             ``<set>/labels``) holding one file per shard; every dataset in it is joined
             to the samples as ``labels/<dataset>`` (as stored, NaN-padded). A label file
             whose ``source_sha256`` is not its shard's digest is refused.
+        max_open: shard files kept open in each process (default ``MAX_OPEN``; the
+            least recently opened is closed first). A reader that goes through the set in
+            order needs 1: each open file costs about 1 MB (HDF5's own structures).
 
     Refuses (InputError) a set without index.json, with a malformed index, a missing
     or truncated shard, a digest that does not match, or root attributes (kind, count,
@@ -128,8 +142,12 @@ class ShardSet:
         digests: str = "eager",
         shards: Iterable[int] | None = None,
         labels: str | os.PathLike | None = None,
+        max_open: int | None = None,
     ):
         self.set_dir = Path(set_dir)
+        self.max_open = self.MAX_OPEN if max_open is None else int(max_open)
+        if self.max_open < 1:
+            raise ValueError(f"max_open must be at least 1, got {max_open!r}")
         self.index = read_index(self.set_dir)
         self.kind = self.index["kind"]
         self.config = self.index["config"]
@@ -217,7 +235,7 @@ class ShardSet:
         if f is None:
             if self.digests == "lazy":
                 self._verify(i)
-            f = h5().File(self.shard_path(i), "r")
+            f = open_for_reading(self.shard_path(i))
             e = self.index["shards"][i]
             a = f.attrs
             if (
@@ -230,7 +248,7 @@ class ShardSet:
                 raise InputError(
                     f"{self.shard_path(i)}: root attributes (kind, count, config) disagree with index.json"
                 )
-            if len(self._files) >= self.MAX_OPEN:  # bound open files on sets of thousands of shards
+            if len(self._files) >= self.max_open:  # bound open files on sets of thousands of shards
                 old = next(iter(self._files))
                 self._files.pop(old)[0].close()
                 lf = self._label_files.pop(old, None)
@@ -246,7 +264,7 @@ class ShardSet:
     def _open_labels(self, i: int):
         path = self.labels_dir / self.index["shards"][i]["name"]
         try:
-            f = h5().File(path, "r")
+            f = open_for_reading(path)
         except OSError as e:
             raise InputError(f"{path}: cannot be read as HDF5 ({e})") from None
         if f.attrs.get("source_sha256") != self.index["shards"][i]["sha256"]:
