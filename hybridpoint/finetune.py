@@ -47,8 +47,8 @@ import numpy as np
 
 from .geometry.warp import down_coords, up_coords, upsample
 from .io import InputError, atomic_path, truncate_metrics, write_json_atomic
-from .models.hybrid_aliked import InferenceConfig
 from .models.checkpoint import CHECKPOINT_FORMAT
+from .models.hybrid_aliked import InferenceConfig
 
 
 @dataclass
