@@ -1,16 +1,24 @@
 """Benchmark of the cube map -> fisheye conversion, all measured in one run on the same inputs.
 
 Prints fisheye images per second for
-  (a) our converter: datagen.cubemap.convert (padded atlas + cached table + one remap),
-  (b) the naive way: the same, with the rays and the table rebuilt for every image,
+  (a) ours, fixed orientation: what the command does per image (the location's atlas is
+      built once per location, the cached table, one remap),
+  (b) the naive way: datagen.cubemap.convert with the rays and the table rebuilt per image,
   (c) the lower bound: a bare cv2.remap of a ready atlas through ready float maps,
-and the ratio of the time per image (a)/(c) (goal: <= 1.5). For context it also prints
-(d) random orientations (a table per image, from cached rays) and the PNG costs of one
-location: decoding its 6 faces and encoding the fisheye image (compression 3), which
-bound the command as a whole. File decoding is excluded from (a)-(d).
+  (d) ours, a new orientation per image (``--rotations N``): a table per image from the
+      camera's cached rays, then the remap,
+the ratios (a)/(c) (goal <= 1.5) and (d)/(c) (goal <= 3), and, apart, the atlas that a
+location costs once: ``convert`` builds it on every call, which is the command's cost per
+image where a location gives a single image (its ratio is printed too). Then the PNG costs of one
+location: decoding its 6 faces against encoding the fisheye image with the encoder the
+command uses (png_mode "fast") and with zlib levels 1..3 (png_mode "level": 3 was the
+default before), with their sizes: the ratio encode / decode (goal <= 1: the command
+writes no slower than it reads) and the size of the command's PNGs over level 3's.
+File reads and writes are excluded (decoding and encoding only).
 
     python bench/cubemap2fisheye.py            # 6 x 512 x 512 faces -> 1024 x 1024, RGB
     python bench/cubemap2fisheye.py --quick    # 6 x 64 x 64 -> 128 x 128
+    python bench/cubemap2fisheye.py --threads 1  # as in --workers N (one OpenCV thread each)
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ from _ratio import report  # bench/_ratio.py: the line make bench collects
 from datagen import cubemap as cm
 from datagen import remap
 from hybridpoint.geometry.cameras import fisheye_like
+from hybridpoint.io import encode_png
 
 
 def synthetic_faces(n: int, channels: int, seed: int = 0) -> np.ndarray:
@@ -75,16 +84,17 @@ def main(argv=None) -> None:
     env = cm.Environment("cube", faces)
     cam = fisheye_like("equidistant", size, 190.0)
     R = cm.rotation_from_ypr(20.0, 10.0, 0.0)
+    atlas = cm.cube_atlas(faces)  # render_location: once per location
 
     def ours():
-        return cm.convert(env, cam, R)
+        return cm.render(atlas, cm.remap_table(cam, R, env))
 
     def naive():
         cm.camera_rays.cache_clear()
+        remap._table_rays.cache_clear()
         remap._cached_table.cache_clear()
         return cm.convert(env, cam, R)
 
-    atlas = cm.cube_atlas(faces)
     table = cm.cube_table(cam, R, n, fixed_point=False)
 
     def bare():
@@ -94,36 +104,72 @@ def main(argv=None) -> None:
 
     def random_orientation():
         Rk = cm.rotation_from_ypr(*cm.random_orientation(rng, 90.0, 0.0))
-        return cm.render(cm.cube_atlas(faces), cm.cube_table(cam, Rk, n))
+        return cm.render(atlas, cm.cube_table(cam, Rk, n))
 
-    assert np.array_equal(ours(), bare()), "converter and bare remap disagree"
-    t = per_image({"a": ours, "c": bare}, repeat)
-    t_a, t_c = t["a"], t["c"]
-    slow = per_image({"b": naive, "d": random_orientation}, max(3, repeat // 4))
-    t_b, t_d = slow["b"], slow["d"]
+    def table_only():
+        return cm.cube_table(cam, R, n)
+
+    def convert():  # atlas + cached table + remap, per call
+        return cm.convert(env, cam, R)
+
+    assert np.array_equal(ours(), bare()) and np.array_equal(convert(), bare()), "converter and bare remap disagree"
+    t = per_image({"a": ours, "c": bare, "d": random_orientation, "table": table_only}, repeat)
+    t_a, t_c, t_d, t_table = t["a"], t["c"], t["d"], t["table"]
+    slow = per_image({"b": naive, "conv": convert, "atlas": lambda: cm.cube_atlas(faces)}, max(3, repeat // 4))
+    t_b, t_conv, t_atlas = slow["b"], slow["conv"], slow["atlas"]
+
     img = ours()
     pngs = [cv2.imencode(".png", faces[f], [cv2.IMWRITE_PNG_COMPRESSION, 3])[1] for f in range(6)]
+    mode = cm.CubemapConfig().png_mode
+    encoders = {f"{mode} (the command's)": (3, mode), **{f"level {k}": (k, "level") for k in (1, 2, 3)}}
+    sizes = {k: len(encode_png(img, *p)) for k, p in encoders.items()}
     io = per_image(
         {
             "dec": lambda: [cv2.imdecode(b, cv2.IMREAD_COLOR) for b in pngs],
-            "enc": lambda: cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3]),
+            **{k: (lambda p=p: encode_png(img, *p)) for k, p in encoders.items()},
         },
         max(3, repeat // 4),
     )
-    t_dec, t_enc = io["dec"], io["enc"]
+    t_dec, ours_png = io["dec"], next(iter(encoders))
+    t_enc = io[ours_png]
 
     print(
         f"6 x {n}x{n} RGB faces -> {size}x{size} equidistant fisheye, "
         f"cv2 threads {cv2.getNumThreads()}, median of {repeat} calls"
     )
-    print(f"(a) ours (atlas + cached table + remap): {1 / t_a:9.1f} images/s  ({t_a * 1e3:7.2f} ms)")
-    print(f"(b) naive (table rebuilt per image):     {1 / t_b:9.1f} images/s  ({t_b * 1e3:7.2f} ms)")
-    print(f"(c) bare cv2.remap lower bound:          {1 / t_c:9.1f} images/s  ({t_c * 1e3:7.2f} ms)")
-    print(f"(d) random orientation (table per image):{1 / t_d:9.1f} images/s  ({t_d * 1e3:7.2f} ms)")
-    print(f"    PNG decode of 6 faces {t_dec * 1e3:.2f} ms, PNG encode of the fisheye image {t_enc * 1e3:.2f} ms")
-    print(f"ratio (a)/(c) time per image: {t_a / t_c:.2f} (goal <= 1.5); (b)/(a): {t_b / t_a:.1f}x slower")
+    print(f"(a) ours, fixed orientation (cached table + remap): {1 / t_a:7.1f} images/s  ({t_a * 1e3:7.2f} ms)")
+    print(f"(b) naive (rays and table rebuilt per image):       {1 / t_b:7.1f} images/s  ({t_b * 1e3:7.2f} ms)")
+    print(f"(c) bare cv2.remap lower bound:                     {1 / t_c:7.1f} images/s  ({t_c * 1e3:7.2f} ms)")
+    print(f"(d) ours, new orientation (table per image + remap):{1 / t_d:7.1f} images/s  ({t_d * 1e3:7.2f} ms)")
+    print(f"    of which the table alone: {t_table * 1e3:.2f} ms")
+    print(
+        f"    once per location: the atlas {t_atlas * 1e3:.2f} ms "
+        f"(convert(), which builds it on every call: {t_conv * 1e3:.2f} ms, {t_conv / t_c:.2f}x the remap)"
+    )
+    print(
+        f"ratio (a)/(c): {t_a / t_c:.2f} (goal <= 1.5); (d)/(c): {t_d / t_c:.2f} (goal <= 3); (b)/(a): {t_b / t_a:.1f}x"
+    )
+    print(
+        f"PNG decode of the 6 faces (level 3 files): {t_dec * 1e3:.2f} ms; encode of the {size}x{size} fisheye image:"
+    )
+    base = sizes["level 3"]
+    for k in encoders:
+        print(
+            f"    {k:22s} {io[k] * 1e3:7.2f} ms ({io[k] / t_dec:.2f}x the decode)  "
+            f"{sizes[k]:9d} bytes ({sizes[k] / base - 1:+.1%} vs level 3)"
+        )
     report("cubemap2fisheye", t_a / t_c, "time per image, ours over bare cv2.remap (fixed orientation)", "<= 1.5")
-    report("cubemap2fisheye-random", t_d / t_c, "time per image, new orientation per image over bare cv2.remap")
+    report(
+        "cubemap2fisheye-convert", t_conv / t_c, "time per image, convert() (atlas built per image) over bare cv2.remap"
+    )
+    report("cubemap2fisheye-random", t_d / t_c, "time per image, new orientation per image over bare cv2.remap", "<= 3")
+    report(
+        "cubemap2fisheye-png",
+        t_enc / t_dec,
+        f"PNG encode ({mode}) of a fisheye image over decode of its 6 faces",
+        "<= 1",
+    )
+    report("cubemap2fisheye-png-size", sizes[ours_png] / base, f"PNG size, {mode} over zlib level 3 (the old default)")
 
 
 if __name__ == "__main__":

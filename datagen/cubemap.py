@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing as mp
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +30,7 @@ from tqdm import tqdm
 
 from hybridpoint.config import to_dict
 from hybridpoint.geometry.cameras import CameraModel, camera_from_dict
-from hybridpoint.io import InputError, read_json, write_json_atomic, write_png_atomic, write_text_atomic
+from hybridpoint.io import PNG_MODES, InputError, read_json, write_json_atomic, write_png_atomic, write_text_atomic
 
 from .atlas import ATLAS_COLS, PAD, atlas_origin, cube_atlas, environment_atlas, equirect_atlas
 from .faces import (
@@ -116,7 +117,10 @@ class CubemapConfig:
     max_roll_deg: float = 0.0  # random: roll uniform in [-max, max] degrees
     seed: int = 0  # random orientations: rng = default_rng([seed, location key, index])
     fixed_point: bool = False  # cv2.convertMaps fixed-point tables (1/32 texel); float maps were as fast in bench/
-    png_compression: int = 3  # cv2 PNG compression level 0..9 (3: fast, about 10 % larger than 9)
+    png_compression: int = 3  # zlib level 0..9 of png_mode "level" (3: about 10 % larger than 9); "fast": 0 stores
+    # "fast": zlib's run-length strategy with the fast PNG filters (about 2.5x faster to write than level 3, about
+    # its size); "level": png_compression with libpng's adaptive filters (the bytes before issue 13). Same pixels.
+    png_mode: str = "fast"
     g2d_position_tol: float = 0.01  # g2d: captures closer than this (game units) are one location
     g2d_angle_tol_deg: float = 1.0  # g2d: largest deviation of a capture's rotation from a cube face direction
 
@@ -134,6 +138,8 @@ class CubemapConfig:
             raise InputError(f"--max-roll: must be in [0, 180] degrees, got {self.max_roll_deg:g}")
         if not 0 <= self.png_compression <= 9:
             raise InputError(f"png_compression: must be in 0..9, got {self.png_compression}")
+        if self.png_mode not in PNG_MODES:
+            raise InputError(f"png_mode: must be one of {', '.join(PNG_MODES)}, got {self.png_mode!r}")
         return self
 
     def g2d(self) -> G2DConfig:
@@ -192,26 +198,39 @@ def _worker_location(loc: Location) -> list[dict]:
 
 
 def render_location(loc: Location, camera: CameraModel, cfg: CubemapConfig, root: Path, out: Path) -> list[dict]:
-    """Render (if not done yet) every image of one location; returns its manifest entries."""
+    """Render (if not done yet) every image of one location; returns its manifest entries.
+
+    Each image is encoded and written in a background thread while the next one is
+    computed (``cv2.imencode`` and the file write release the GIL; one write in flight at
+    a time); every write has finished, or raised here, when this returns.
+    """
     views = view_orientations(loc, cfg)
     atlas = env = None
-    for k, ypr in enumerate(views):
-        path = out / "images" / image_name(loc, k)
-        if path.exists():
-            continue
-        if env is None:
-            env = load_environment(loc, cfg.grayscale)
-            atlas = environment_atlas(env)
-        R = rotation_from_ypr(*ypr)
-        if cfg.rotations > 0:  # one table per image: caching would only hold memory
-            table = (
-                cube_table(camera, R, env.shape[0], cfg.fixed_point)
-                if env.kind == "cube"
-                else equirect_table(camera, R, env.shape[1], env.shape[0], cfg.fixed_point)
-            )
-        else:
-            table = remap_table(camera, R, env, cfg.fixed_point)
-        write_png_atomic(path, render(atlas, table), compression=cfg.png_compression)
+    # leaving the block waits for the write in flight, also when an error leaves it
+    with ThreadPoolExecutor(1, thread_name_prefix="png") as writer:
+        pending = None
+        for k, ypr in enumerate(views):
+            path = out / "images" / image_name(loc, k)
+            if path.exists():
+                continue
+            if env is None:
+                env = load_environment(loc, cfg.grayscale)
+                atlas = environment_atlas(env)
+            R = rotation_from_ypr(*ypr)
+            if cfg.rotations > 0:  # one table per image: caching would only hold memory
+                table = (
+                    cube_table(camera, R, env.shape[0], cfg.fixed_point)
+                    if env.kind == "cube"
+                    else equirect_table(camera, R, env.shape[1], env.shape[0], cfg.fixed_point)
+                )
+            else:
+                table = remap_table(camera, R, env, cfg.fixed_point)
+            image = render(atlas, table)
+            if pending is not None:
+                pending.result()  # the previous image's write: raises its error here
+            pending = writer.submit(write_png_atomic, path, image, cfg.png_compression, cfg.png_mode)
+        if pending is not None:
+            pending.result()
     return [manifest_entry(loc, k, ypr, root) for k, ypr in enumerate(views)]
 
 

@@ -123,17 +123,53 @@ def image_size(path: str | os.PathLike) -> tuple[int, int]:
     return img.shape[1], img.shape[0]
 
 
-def write_png_atomic(path: str | os.PathLike, image: np.ndarray, compression: int = 3) -> None:
-    """Write (H, W) gray or (H, W, 3) RGB uint8 as PNG, atomically. Same input, same bytes."""
+#: PNG encoders (``mode`` of ``encode_png``/``write_png_atomic``). "level": zlib at the
+#: given level with libpng's adaptive filter choice per row (what OpenCV does for an
+#: explicit level; the encoder of every version before issue 13). "fast": zlib's
+#: run-length strategy (Z_RLE) with the fast filters only (none, sub, up, chosen per row):
+#: about 2.5x faster to write than level 3 at about the same size (bench/cubemap2fisheye.py
+#: prints both); under Z_RLE the levels 1..9 give the same bytes and 0 stores. Either way
+#: the same image and settings give the same bytes, and the decoded pixels are the image's.
+PNG_MODES = ("level", "fast")
+
+
+def png_params(compression: int = 3, mode: str = "level") -> list[int]:
+    """``cv2.imencode`` parameters of a PNG encoder (see ``PNG_MODES``)."""
+    import cv2
+
+    if mode not in PNG_MODES:
+        raise ValueError(f"PNG mode must be one of {', '.join(PNG_MODES)}, got {mode!r}")
+    # the level first: OpenCV resets the strategy when it reads the level
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(compression)]
+    if mode == "fast":
+        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+        if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.11; before, libpng's adaptive choice
+            params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FAST_FILTERS]
+    return params
+
+
+def encode_png(image: np.ndarray, compression: int = 3, mode: str = "level") -> bytes:
+    """(H, W) gray or (H, W, 3) RGB uint8 -> PNG bytes. Same input, same bytes.
+
+    Releases the GIL while it encodes (``cv2.imencode``), so it can run in a thread."""
     import cv2
 
     img = image
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, compression])
+    ok, buf = cv2.imencode(".png", img, png_params(compression, mode))
     if not ok:
-        raise OSError(f"{path}: PNG encoding failed")
-    write_bytes_atomic(path, buf.tobytes())
+        raise OSError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def write_png_atomic(path: str | os.PathLike, image: np.ndarray, compression: int = 3, mode: str = "level") -> None:
+    """Write (H, W) gray or (H, W, 3) RGB uint8 as PNG, atomically. Same input, same bytes."""
+    try:
+        data = encode_png(image, compression, mode)
+    except OSError as e:
+        raise OSError(f"{path}: {e}") from None
+    write_bytes_atomic(path, data)
 
 
 def truncate_metrics(path: Path, keep_until: int) -> None:
