@@ -295,7 +295,9 @@ def main() -> None:
         "  16-core machine = 16 processes at the per-core rate x the measured 2-worker efficiency (speedup / 2), "
         "assumed to hold at 16;\n"
         "  16-task job array = 16 two-core machines like this one, each --workers 2 at the measured 2-worker rate "
-        "on 1/16 of the images, + a command's and a pool's start-up per task"
+        "on 1/16 of the images, + a command's and a pool's start-up per task;\n"
+        f"  (this machine's own 2-process efficiency in the same rounds: {machine / 2:.2f}; well below 1 means the "
+        "machine was busy and the 16-core hours are pessimistic)"
     )
     print("  stage                 per image, 1 core   2w efficiency      16-core machine    16-task job array")
     total16 = total_arr = 0.0
