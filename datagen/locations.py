@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridpoint.io import InputError, read_image
+from hybridpoint.io import InputError, check_file, image_size, read_image
 
 from .faces import (
     DEFAULT_FACE_NAMES,
@@ -30,13 +30,12 @@ from .g2d import G2DConfig, g2d_locations, read_g2d_face
 
 
 def _find_face_file(folder: Path, name: str) -> Path | None:
-    if Path(name).suffix:
-        p = folder / name
-        return p if p.is_file() else None
-    found = [folder / (name + e) for e in IMAGE_EXTS if (folder / (name + e)).is_file()]
+    candidates = [folder / name] if Path(name).suffix else [folder / (name + e) for e in IMAGE_EXTS]
+    # a symlink that reaches no file (a loop, a dangling link) is named, not taken for a missing face
+    found = [p for p in candidates if p.is_file() or p.is_symlink()]
     if len(found) > 1:
         raise InputError(f"{folder / name}.*: several files for one face ({', '.join(p.name for p in found)})")
-    return found[0] if found else None
+    return check_file(found[0]) if found else None
 
 
 def _folder_location(folder: Path, layout: str, names: tuple[str, ...]) -> Location:
@@ -59,7 +58,13 @@ def discover_locations(root: str | Path, layout: str, face_names: tuple[str, ...
       location each, named by the file stem, sorted);
     - g2d: ``root`` is a G2D ``dataset`` folder (``6dpose_list.txt`` + ``images/``).
     """
-    root = Path(root)
+    locs = _discover(Path(root), layout, face_names, g2d_cfg)
+    for loc in locs:  # every header before any output is written
+        check_location_files(loc)
+    return locs
+
+
+def _discover(root: Path, layout: str, face_names: tuple[str, ...], g2d_cfg) -> list[Location]:
     if layout not in LAYOUTS:
         raise InputError(f"--layout: unknown layout {layout!r} (known: {', '.join(LAYOUTS)})")
     if not root.exists():
@@ -99,10 +104,20 @@ def discover_locations(root: str | Path, layout: str, face_names: tuple[str, ...
     return locs
 
 
-def _check_square_faces(faces: list[np.ndarray], files: list[str]) -> None:
-    h0, w0 = faces[0].shape[:2]
-    for img, f in zip(faces, files):
-        h, w = img.shape[:2]
+def check_location_files(loc: Location) -> None:
+    """Check a location's files from their headers (PNG, JPEG; other formats are decoded):
+    InputError naming the file for an unreadable, truncated, 16-bit, alpha, palette, CMYK or
+    oversized image, and for faces that are not square or not all of one size. A bad file is
+    so refused before the command writes anything."""
+    sizes = [image_size(f) for f in loc.files]
+    if loc.layout in FOLDER_LAYOUTS:
+        _check_square_faces(sizes, list(loc.files))
+
+
+def _check_square_faces(sizes: list[tuple[int, int]], files: list[str]) -> None:
+    """``sizes``: (width, height) per face file."""
+    w0, h0 = sizes[0]
+    for (w, h), f in zip(sizes, files):
         if h != w:
             raise InputError(f"{f}: face is {w}x{h}, faces must be square")
         if (h, w) != (h0, w0):
@@ -116,11 +131,11 @@ def load_environment(loc: Location, grayscale: bool = False) -> Environment:
     naming the file for unreadable, non-square or mismatched faces."""
     if loc.layout == "g2d":
         faces = [read_g2d_face(f, t, grayscale) for f, t in zip(loc.files, loc.transforms)]
-        _check_square_faces(faces, list(loc.files))
+        _check_square_faces([(f.shape[1], f.shape[0]) for f in faces], list(loc.files))
         return Environment("cube", np.stack(faces))
     if loc.layout in FOLDER_LAYOUTS:
         faces = [read_image(f, grayscale) for f in loc.files]
-        _check_square_faces(faces, list(loc.files))
+        _check_square_faces([(f.shape[1], f.shape[0]) for f in faces], list(loc.files))
         return Environment("cube", np.stack(faces))
     img = read_image(loc.files[0], grayscale)
     if loc.layout == "equirect":

@@ -26,7 +26,7 @@ import numpy as np
 
 from hybridpoint.geometry.cameras import CameraModel, camera_from_dict, camera_from_json, load_camera
 from hybridpoint.geometry.homography import HomographyConfig, difficulty_group, sample_view_table, view_axis_angle_deg
-from hybridpoint.io import InputError, image_size, read_image
+from hybridpoint.io import InputError, check_file, image_size, read_image
 
 from .provenance import card_facts
 
@@ -237,18 +237,32 @@ class HybridSampler:
 
 
 def list_images(folder: str | Path) -> list[str]:
-    """Image files under ``folder`` (recursive), as sorted relative POSIX paths."""
+    """Image files under ``folder`` (recursive, symlinked folders followed), as sorted relative
+    POSIX paths. InputError for a symlink loop (a link back to a folder above it) or an image
+    name whose symlink reaches no file."""
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: not a folder")
-    files = sorted(
-        p.relative_to(folder).as_posix()
-        for p in folder.rglob("*")
-        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
-    )
+    files: list[str] = []
+
+    def walk(d: Path, rel: str, above: tuple[tuple[int, int], ...]) -> None:
+        for entry in sorted(os.scandir(d), key=lambda e: e.name):
+            p, name = Path(entry.path), f"{rel}{entry.name}"
+            if entry.is_dir():  # follows symlinks
+                st = p.stat()
+                if (st.st_dev, st.st_ino) in above:
+                    raise InputError(f"{p}: symlink loop (it leads back to {p.resolve()}, a folder above it)")
+                walk(p, name + "/", (*above, (st.st_dev, st.st_ino)))
+            elif Path(entry.name).suffix.lower() in IMAGE_SUFFIXES and not entry.name.startswith("."):
+                if not entry.is_file():
+                    check_file(p, "image")  # a symlink loop or a dangling link: named
+                files.append(name)
+
+    st = folder.stat()
+    walk(folder, "", ((st.st_dev, st.st_ino),))
     if not files:
         raise InputError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
-    return files
+    return sorted(files)
 
 
 def center_crop_to_aspect(img: np.ndarray, aspect: float) -> np.ndarray:
@@ -309,7 +323,7 @@ class PairsConfig:
 @dataclass(frozen=True)
 class Pair:
     id: str
-    fisheye: str  # absolute or relative to the pairs file's folder
+    fisheye: str  # the path (the file's folder / its relative name)
     perspective: str
     camera_json: str  # the fisheye camera at the input image's resolution
     K: tuple[tuple[float, ...], ...]
@@ -326,6 +340,19 @@ def _matrix(v, where: str, name: str) -> np.ndarray:
     if m is None or m.shape != (3, 3) or not np.all(np.isfinite(m)):
         raise InputError(f"{where}: '{name}' must be a 3x3 matrix of numbers")
     return m
+
+
+def _inside(base: Path, rel, where: str, key: str) -> Path:
+    """``base / rel`` for a relative path that stays inside ``base``; InputError otherwise (a pairs
+    file from elsewhere must not make the command read files outside its folder)."""
+    if not isinstance(rel, str) or not rel:
+        raise InputError(f"{where}: '{key}' must be a file name, got {rel!r}")
+    if Path(rel).is_absolute() or os.path.normpath(rel).split(os.sep)[0] == "..":
+        raise InputError(
+            f"{where}: '{key}' {rel!r} lies outside the folder of the pairs file ({base}); "
+            "paths must be relative to it, without '..'"
+        )
+    return base / rel
 
 
 def read_pairs(path: str | Path) -> list[Pair]:
@@ -348,18 +375,21 @@ def read_pairs(path: str | Path) -> list[Pair]:
         for key in ("fisheye", "perspective", "fisheye_camera", "K", "R_persp_from_fisheye"):
             if key not in d:
                 raise InputError(f"{where}: missing '{key}'")
+        for key in ("fisheye", "perspective"):
+            _inside(base, d[key], where, key)
+            if not (base / d[key]).is_file():
+                raise InputError(f"{where}: {key} image {base / str(d[key])} not found")
         pid = str(d.get("id") or Path(d["fisheye"]).stem)
         if pid in seen:
             raise InputError(f"{where}: duplicate id {pid!r}")
         seen.add(pid)
-        for key in ("fisheye", "perspective"):
-            if not isinstance(d[key], str) or not (base / d[key]).is_file():
-                raise InputError(f"{where}: {key} image {base / str(d[key])} not found")
         w, h = image_size(base / d["fisheye"])
         fc = d["fisheye_camera"]
+        if not isinstance(fc, dict):
+            fc = _inside(base, fc, where, "fisheye_camera")
         try:
             # the image size is passed for calib_results.txt files that do not record it
-            cam = camera_from_dict(fc) if isinstance(fc, dict) else load_camera(base / str(fc), w, h)
+            cam = camera_from_dict(fc) if isinstance(fc, dict) else load_camera(fc, w, h)
         except InputError as e:
             raise InputError(f"{where}: fisheye_camera: {e}") from None
         K = _matrix(d["K"], where, "K")

@@ -25,6 +25,7 @@ other way round).
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import math
 import os
@@ -40,7 +41,7 @@ import torch.nn as nn
 
 from .augment import AugmentConfig, augment
 from .config import to_dict
-from .io import InputError, atomic_path, truncate_metrics, write_json_atomic
+from .io import InputError, truncate_metrics, write_bytes_atomic, write_json_atomic
 from .losses import LossConfig
 
 STAGES = ("detector", "joint")
@@ -291,6 +292,24 @@ class EpochBatchSampler(torch.utils.data.Sampler):
             epoch, b = epoch + 1, 0
 
 
+def _check_image_sizes(set_dir, ds) -> None:
+    """InputError (before anything is written) for stored images the network cannot take."""
+    from .models.net import CELL
+
+    if len(ds) == 0:
+        return
+    s = ds.shards.sample(0)
+    for name in ("image", "fisheye/image", "perspective/image"):
+        if name in s:
+            a = s[name]
+            h, w = a.shape[1:3] if name == "perspective/image" else a.shape[:2]
+            if h % CELL or w % CELL:
+                raise InputError(
+                    f"{set_dir}: {name} is {w}x{h}; the network takes sides that are multiples of {CELL} "
+                    f"(make the set with such a --size)"
+                )
+
+
 def open_training_sets(cfg: TrainConfig, dist_info: DistInfo) -> torch.utils.data.Dataset:
     """This rank's share of every shard set, wrapped as TrainSamples and concatenated."""
     from . import shards
@@ -306,6 +325,7 @@ def open_training_sets(cfg: TrainConfig, dist_info: DistInfo) -> torch.utils.dat
             raise InputError(f"{set_dir}: a '{kind}' set needs a labels folder (hybrid-train label)")
         if cfg.stage == "joint" and kind != "hybrid":
             raise InputError(f"{set_dir}: the joint stage trains on hybrid sets, this is a '{kind}' set")
+        _check_image_sizes(set_dir, ds)
         kinds.add("hybrid" if kind == "hybrid" else "single")
         parts.append(TrainSamples(ds, kind, j, cfg.stage, cfg.seed, cfg.data.augment, cfg.data.max_labels))
     if len(kinds) > 1:
@@ -504,8 +524,9 @@ def save_checkpoint(path: Path, net, opt, sched, step: int, cfg: TrainConfig, po
         # the sampler's order is a function of (seed, rank, epoch): the position is the data state
         data_position={"step": step, "epoch": position[0], "batch": position[1]},
     )
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    buf = io.BytesIO()
+    torch.save(state, buf)  # in memory first: a full disk then fails as a plain OSError naming the file
+    write_bytes_atomic(path, buf.getbuffer())
 
 
 def load_checkpoint(path: str | Path) -> dict:
@@ -570,6 +591,26 @@ class TrainRun:
     step: int = 0
 
 
+def _check_architecture(path: Path, ckpt: dict, net: nn.Module, cfg: TrainConfig) -> None:
+    """InputError if the checkpoint holds another network than the run's config builds."""
+    from .models.presets import model_config, preset_name
+
+    have = getattr(net, "config", None)
+    if have is None or ckpt["model_config"] == have.to_dict():
+        return
+
+    def name(c) -> str:
+        try:
+            return repr(preset_name(model_config(c)) or "a custom model")
+        except InputError:
+            return "an unknown model"
+
+    raise InputError(
+        f"{path}: holds a network of preset {name(ckpt['model_config'])}, the run's config builds {name(have)} "
+        f"(model {cfg.model!r}{', init ' + repr(cfg.init) if cfg.init else ''}); resume with the config that made it"
+    )
+
+
 def _prepare(cfg: TrainConfig, run_dir: Path, resume: bool) -> TrainRun:
     dist_info, device = setup_distributed(cfg.device)
     seed_everything(cfg.seed, dist_info.rank)
@@ -582,6 +623,7 @@ def _prepare(cfg: TrainConfig, run_dir: Path, resume: bool) -> TrainRun:
     ckpt_path = run_dir / "checkpoint.pt"
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path)
+        _check_architecture(ckpt_path, ckpt, net, cfg)
         net.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
@@ -713,10 +755,10 @@ def run_training(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, st
         raise InputError(f"{run_dir}: holds a checkpoint already; continue it with --resume or choose another --out")
     run = _prepare(cfg, run_dir, resume)
     stop_at = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    dataset = open_training_sets(cfg, run.dist)  # every input checked before the run folder is written
+    run_dir.mkdir(parents=True, exist_ok=True)  # by every rank: each writes its samples.rank<r>.jsonl there
     if run.dist.main:
-        run_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run_dir / "config.json", to_dict(cfg))
-    dataset = open_training_sets(cfg, run.dist)
     loader, sampler = make_loader(dataset, cfg, run.dist, run.device, run.step)
     metrics = MetricsLog(run_dir, run.step, cfg.tensorboard, run.dist.main)
     try:

@@ -2,7 +2,8 @@
 
 Commands raise :class:`hybridpoint.io.InputError` for bad input; ``run_cli`` prints
 ``<prog>: error: <message>`` on one line and exits 2 (click's own usage errors also
-exit 2). Modules that define commands are imported only when the command runs, so
+exit 2), and so it does for an ``OSError`` (``<file>: <reason>``: a read-only output
+folder, a full disk). Modules that define commands are imported only when the command runs, so
 ``hybrid-datagen --help`` stays fast and does not import torch.
 
 Config options (``config_option``): an option that sets keys of the command's config
@@ -23,7 +24,7 @@ from typing import Any
 import click
 from click.core import ParameterSource
 
-from ..io import InputError
+from ..io import InputError, os_error_line
 
 
 class LazyGroup(click.Group):
@@ -47,11 +48,14 @@ class LazyGroup(click.Group):
 
 
 def run_cli(cmd: click.Command, prog: str, argv=None) -> None:
-    """Run a click command; InputError -> one line on stderr and exit 2."""
+    """Run a click command; InputError or OSError -> one line on stderr and exit 2."""
     try:
         rv = cmd.main(args=argv, prog_name=prog, standalone_mode=False)
     except InputError as e:
         click.echo(f"{prog}: error: {e}", err=True)
+        sys.exit(2)
+    except OSError as e:  # an output that cannot be written (read-only folder, full disk): one line too
+        click.echo(f"{prog}: error: {os_error_line(e)}", err=True)
         sys.exit(2)
     except click.exceptions.Abort:
         click.echo(f"{prog}: aborted", err=True)

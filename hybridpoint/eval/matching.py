@@ -7,6 +7,7 @@ the matches are deterministic (tests check it against cv2.BFMatcher with crossCh
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -132,7 +133,7 @@ def match_images(
     ``estimate`` (0 without it), ``figure`` and ``write`` (bench/match.py prints them).
     """
     from ..geometry.cameras import load_camera
-    from ..io import InputError, read_image, write_json_atomic, write_png_atomic
+    from ..io import InputError, atomic_path, read_image, write_png_atomic
     from .estimate import EstimateConfig, estimate_between_cameras
     from .figures import draw_matches
     from .methods import build_method, parse_methods
@@ -190,8 +191,11 @@ def match_images(
     clock.lap("estimate")
     figure = draw_matches(img1, img2, x1, x2, correct, f"{method.name}: {len(m)} matches")
     clock.lap("figure")
-    write_json_atomic(out_dir / "matches.json", result)
-    write_png_atomic(out_dir / "matches.png", figure)
+    # both or neither: the figure is renamed into place inside the JSON's temporary block, so
+    # a failed write (full disk) removes the JSON's temporary file too
+    with atomic_path(out_dir / "matches.json") as tmp:
+        tmp.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+        write_png_atomic(out_dir / "matches.png", figure)
     clock.lap("write")
     return result
 

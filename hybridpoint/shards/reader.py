@@ -36,6 +36,11 @@ from .format import (
 )
 
 
+def _first_line(e: BaseException) -> str:
+    lines = str(e).strip().splitlines()
+    return lines[0] if lines else type(e).__name__
+
+
 def read_index(set_dir: str | os.PathLike) -> dict:
     """Read and structurally validate ``<set>/index.json``; InputError naming the problem.
 
@@ -222,8 +227,8 @@ class ShardSet:
             if not (p / self.index["shards"][i]["name"]).is_file():
                 raise InputError(f"{p / self.index['shards'][i]['name']}: missing label file")
         self.labels_dir = p
-        for i in self.shard_ids:  # refuse stale labels now, not in the middle of an epoch
-            f, _ = self._open_labels(i)
+        for i in self.shard_ids:  # refuse stale or corrupt labels now, not in the middle of an epoch
+            f, _ = self._open_labels(i, read_all=True)
             f.close()
         return p
 
@@ -235,7 +240,10 @@ class ShardSet:
         if f is None:
             if self.digests == "lazy":
                 self._verify(i)
-            f = open_for_reading(self.shard_path(i))
+            try:
+                f = open_for_reading(self.shard_path(i))
+            except OSError as err:  # the digest may match a file that is no HDF5 at all
+                raise InputError(f"{self.shard_path(i)}: not a readable HDF5 shard ({_first_line(err)})") from None
             e = self.index["shards"][i]
             a = f.attrs
             if (
@@ -261,12 +269,14 @@ class ShardSet:
             self._files[i] = (f, [(n, f[n], c.dtype == "str") for n, c in spec.items() if n in f])
         return self._files[i]
 
-    def _open_labels(self, i: int):
+    def _open_labels(self, i: int, read_all: bool = False):
+        """The label file of shard ``i`` and its dataset names, checked; ``read_all``: also
+        decompress every dataset once (labels carry no digest: a flipped bit shows here)."""
         path = self.labels_dir / self.index["shards"][i]["name"]
         try:
             f = open_for_reading(path)
         except OSError as e:
-            raise InputError(f"{path}: cannot be read as HDF5 ({e})") from None
+            raise InputError(f"{path}: cannot be read as HDF5 ({_first_line(e)})") from None
         if f.attrs.get("source_sha256") != self.index["shards"][i]["sha256"]:
             f.close()
             raise InputError(
@@ -280,6 +290,12 @@ class ShardSet:
                 raise InputError(
                     f"{path}: {n} has shape {f[n].shape}, expected {self.index['shards'][i]['count']} samples"
                 )
+            if read_all:
+                try:
+                    f[n][()]
+                except OSError as e:
+                    f.close()
+                    raise InputError(f"{path}: corrupt, {n} cannot be read ({_first_line(e)})") from None
         return f, sorted(names)
 
     def __getstate__(self):

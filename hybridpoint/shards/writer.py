@@ -4,13 +4,15 @@ Contract: ``stack_samples(kind, samples)`` turns what a generator's ``make_sampl
 into columns; ``write_shard(path, kind, columns, config)`` checks them against the kind's
 entry in ``format.SHARD_KINDS`` (names, dtypes, ranks, per-view shapes; ragged datasets are
 NaN-padded here), writes the file under a temporary name and renames it, and returns its
-index entry. The same columns and config give the same bytes: fixed ``libver`` bounds,
+index entry (the file is built in memory, then written in one write). The same columns
+and config give the same bytes: fixed ``libver`` bounds,
 datasets in sorted order, no object timestamps, one sample per chunk, deflate level 1,
 Fletcher-32 on numeric data.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -18,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ..io import atomic_path, sha256_file
+from ..io import write_bytes_atomic
 from .format import FORMAT, GZIP_LEVEL, LIBVER, VERSION, Ragged, config_to_json, h5, kind_spec
 
 _STR = None  # h5py string dtype, created on first use (h5py imported lazily)
@@ -148,17 +150,24 @@ def write_shard(path: str | os.PathLike, kind: str, samples: dict, config: Any) 
             cols[name] = [str(s) for s in cols[name]]
     n = _check_columns(kind, cols)
     path = Path(path)
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w", libver=LIBVER, track_order=False) as f:
-            f.attrs["format"] = FORMAT
-            f.attrs["version"] = np.int64(VERSION)
-            f.attrs["kind"] = kind
-            f.attrs["count"] = np.int64(n)
-            f.attrs["config"] = config_to_json(config)
-            for name in sorted(cols):  # fixed order -> fixed layout
-                _write_dataset(f, name, cols[name])
-        entry = {"name": path.name, "count": int(n), "bytes": tmp.stat().st_size, "sha256": sha256_file(tmp)}
-    return entry
+    # The file is built in memory (HDF5's core driver: the same bytes as on disk) and written
+    # with one plain write, so a full disk or a write error is an OSError naming the shard;
+    # inside HDF5 a failed flush can crash the process and leave its temporary file behind.
+    f = h5py.File(f"{path}.in-memory", "w", libver=LIBVER, track_order=False, driver="core", backing_store=False)
+    try:
+        f.attrs["format"] = FORMAT
+        f.attrs["version"] = np.int64(VERSION)
+        f.attrs["kind"] = kind
+        f.attrs["count"] = np.int64(n)
+        f.attrs["config"] = config_to_json(config)
+        for name in sorted(cols):  # fixed order -> fixed layout
+            _write_dataset(f, name, cols[name])
+        f.flush()
+        data = f.id.get_file_image()
+    finally:
+        f.close()
+    write_bytes_atomic(path, data)
+    return {"name": path.name, "count": int(n), "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
 
 def _write_dataset(f, name: str, value) -> None:

@@ -17,6 +17,9 @@ from .base import CameraModel, _require, _theta_of, normalize, register
 # invpol is a fit of the inverse of pol; beyond the radius where the two disagree by
 # more than this (pixels), world2cam no longer inverts cam2world, so rays are invalid.
 OCAM_INVPOL_TOL_PX = 0.1
+# the domain (monotonic theta, invpol inverting pol) must reach min(width, height) / this
+# from the centre (a fisheye image circle is at least that large)
+MIN_DOMAIN_FRACTION = 4.0
 
 
 @register
@@ -76,6 +79,21 @@ class OCam(CameraModel):
         bad = np.nonzero(~good)[0]
         last = bad[0] - 1 if bad.size else rho.size - 1
         _require(last > 0, self.model, "invpol does not invert pol near the centre (is this an OCamCalib calibration?)")
+        # a calibration describes (nearly) the whole image circle; a domain that ends close to
+        # the centre is a polynomial that turns back (theta stops increasing) or a wrong invpol
+        need = min(self.width, self.height) / MIN_DOMAIN_FRACTION
+        if rho[last] < need:
+            why = (
+                "theta(rho) stops increasing (pol is not monotonic)"
+                if mono[last + 1] <= 0
+                else f"invpol stops inverting pol (by more than {OCAM_INVPOL_TOL_PX} px)"
+            )
+            _require(
+                False,
+                self.model,
+                f"{why} at {rho[last]:.1f} px from the centre, less than 1/{MIN_DOMAIN_FRACTION:g} of the "
+                f"{self.width}x{self.height} image's short side ({need:g} px): is this the calibration of this camera?",
+            )
         object.__setattr__(self, "_rho_lim", float(rho[last]))
         object.__setattr__(self, "_theta_lim", float(theta[last]))
 

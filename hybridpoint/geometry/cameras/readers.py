@@ -151,6 +151,14 @@ def _parse_opencv_yaml(path, text: str) -> dict:
     return root
 
 
+_MEI_KEYS = {
+    None: ("image_width", "image_height", "mirror_parameters", "distortion_parameters", "projection_parameters"),
+    "mirror_parameters": ("xi",),
+    "distortion_parameters": ("k1", "k2", "p1", "p2"),
+    "projection_parameters": ("gamma1", "gamma2", "u0", "v0"),
+}
+
+
 def read_kitti360_yaml(path: str | Path) -> Mei:
     """Read a KITTI-360 / camodocal MEI calibration (``image_02.yaml``) into :class:`Mei`.
 
@@ -187,6 +195,15 @@ def read_kitti360_yaml(path: str | Path) -> Mei:
     params = dict(xi=get("mirror_parameters", "xi"))
     params.update({k: get("distortion_parameters", k) for k in ("k1", "k2", "p1", "p2")})
     params.update({k: get("projection_parameters", k) for k in ("gamma1", "gamma2", "u0", "v0")})
+    for section, keys in _MEI_KEYS.items():  # a key MEI does not have (k3, a typo) would be ignored
+        where = y if section is None else y.get(section)
+        if isinstance(where, dict):
+            extra = sorted(set(where) - set(keys) - ({"model_type", "camera_name"} if section is None else set()))
+            if extra:
+                at = "" if section is None else f" in {section}"
+                raise CameraError(
+                    f"{path}: unknown key(s) {', '.join(extra)}{at} (an MEI calibration has {', '.join(keys)})"
+                )
     try:
         return Mei(width=int(w), height=int(h), **params)
     except CameraError as e:
