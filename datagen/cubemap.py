@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from hybridpoint import interrupt
 from hybridpoint.config import to_dict
 from hybridpoint.geometry.cameras import CameraModel, camera_from_dict
 from hybridpoint.io import PNG_MODES, InputError, read_json, write_json_atomic, write_png_atomic, write_text_atomic
@@ -188,6 +189,7 @@ _WORKER: dict = {}  # per worker process: what _init_worker unpacked (worker pro
 def _init_worker(camera_dict: dict, cfg: CubemapConfig, root: str, out_dir: str) -> None:
     import cv2
 
+    interrupt.worker_signals()  # Ctrl-C is the parent's; SIGTERM ends the worker
     # one process per core already; OpenCV's own threads would only oversubscribe
     cv2.setNumThreads(1)
     _WORKER.update(camera=camera_from_dict(camera_dict), cfg=cfg, root=Path(root), out=Path(out_dir))
@@ -247,7 +249,11 @@ def _prepare_output(out: Path, camera: CameraModel, cfg: CubemapConfig, root: Pa
     cam = camera.to_dict()
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()):
+    # a run killed before its settings file was written leaves at most an empty images/, camera.json and
+    # temporaries: started afresh (camera.json rewritten); images are only made once both files exist
+    left = {p.name for p in out.iterdir() if not interrupt.is_temp(p)} if out.is_dir() else set()
+    fresh = left <= {"images", "camera.json"} and all(interrupt.is_temp(p) for p in (out / "images").glob("*"))
+    if not fresh:
         cam_file, set_file = out / "camera.json", out / SETTINGS_FILE
         if not cam_file.is_file() or not set_file.is_file():
             raise InputError(
@@ -272,7 +278,7 @@ def _prepare_output(out: Path, camera: CameraModel, cfg: CubemapConfig, root: Pa
     for d in (out, out / "images"):
         for tmp in d.glob(".*.tmp*"):  # hybridpoint.io.atomic_path temporaries
             tmp.unlink(missing_ok=True)
-    if not (out / "camera.json").is_file():
+    if fresh or not (out / "camera.json").is_file():
         write_json_atomic(out / "camera.json", cam)
     if not (out / SETTINGS_FILE).is_file():
         write_json_atomic(out / SETTINGS_FILE, settings)
@@ -296,20 +302,29 @@ def cubemap2fisheye(
     _prepare_output(out, camera, cfg, root)
     total = sum(len(view_orientations(loc, cfg)) for loc in locs)
     entries: list[dict] = []
-    with tqdm(total=total, desc="cubemap2fisheye", unit="img", disable=None) as bar:
-        if workers <= 1:
-            for loc in locs:
-                e = render_location(loc, camera, cfg, root, out)
-                entries += e
-                bar.update(len(e))
-        else:
-            # spawn: no fork of a process that may hold OpenCV / BLAS thread pools
-            ctx = mp.get_context("spawn")
-            args = (camera.to_dict(), cfg, str(root), str(out))
-            with ctx.Pool(workers, initializer=_init_worker, initargs=args) as pool:
-                for e in pool.imap(_worker_location, locs, chunksize=1):
+    # a SIGTERM / SIGINT is taken between locations, or while waiting on the pool (never inside
+    # its locks, nor while an image is being written)
+    try:
+        with interrupt.deferred(), tqdm(total=total, desc="cubemap2fisheye", unit="img", disable=None) as bar:
+            if workers <= 1:
+                for loc in locs:
+                    interrupt.check()
+                    e = render_location(loc, camera, cfg, root, out)
                     entries += e
                     bar.update(len(e))
+            else:
+                # spawn: no fork of a process that may hold OpenCV / BLAS thread pools; the workers
+                # start with SIGINT ignored; a stop kills them (interrupt.pool_map)
+                ctx = mp.get_context("spawn")
+                args = (camera.to_dict(), cfg, str(root), str(out))
+                for _, e in interrupt.pool_map(ctx, workers, _worker_location, locs, _init_worker, args):
+                    entries += e
+                    bar.update(len(e))
+    except interrupt.Interrupted as e:  # the workers are gone; the temporaries of their images in progress are not
+        for d in (out, out / "images"):
+            interrupt.remove_temps(d)
+        done = sum(1 for _ in (out / "images").glob("*.png"))
+        raise e.annotate(where=f"with {done} of {total} images written") from None
     write_sources(out, read_sources(root if root.is_dir() else root.parent))
     write_text_atomic(out / "manifest.jsonl", "".join(json.dumps(e, sort_keys=True) + "\n" for e in entries))
     return out

@@ -74,6 +74,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hybridpoint.interrupt import Interrupted, check, deferred, remove_temps
 from hybridpoint.io import InputError, atomic_path, png_size, read_json, write_json_atomic, write_text_atomic
 
 from .provenance import write_sources
@@ -511,6 +512,7 @@ def _write_folder(
     linked = 0
     lines = []
     for loc, cam in items:
+        check()  # a SIGTERM / SIGINT is taken between images (hybridpoint.interrupt)
         linked += place_file(loc.images[cam], folder / "images" / f"{loc.name}.png", link)
         bar.update(1)
         lines.append(json.dumps(_manifest_line(loc, cam, split), sort_keys=True))
@@ -585,6 +587,7 @@ def subsample_kitti360(root: str | Path, out: str | Path, cfg: Kitti360Config, p
     report = Report()
     locs, stats, folders = plan_folders(root, cfg, cameras, report)
     out.mkdir(parents=True, exist_ok=True)
+    remove_temps(out)  # of a killed run: config.json's, report.json's (each image folder clears its own)
     write_json_atomic(out / "config.json", config)
     linked = 0
     bar = tqdm(
@@ -594,10 +597,14 @@ def subsample_kitti360(root: str | Path, out: str | Path, cfg: Kitti360Config, p
         disable=None if progress else True,
     )
     try:
-        for name, items in folders.items():
-            cam, split = name.split("/")
-            cam_json = cameras[cam].to_dict() if cam in cameras else None  # no camera.json for perspective/
-            linked += _write_folder(out / cam / split, items, cam_json, split, cfg.link, bar)
+        with deferred():
+            for name, items in folders.items():
+                cam, split = name.split("/")
+                cam_json = cameras[cam].to_dict() if cam in cameras else None  # no camera.json for perspective/
+                linked += _write_folder(out / cam / split, items, cam_json, split, cfg.link, bar)
+    except Interrupted as e:
+        placed = sum(1 for name in folders for _ in (out / name / "images").glob("*.png"))
+        raise e.annotate(where=f"with {placed} of {sum(len(v) for v in folders.values())} images placed") from None
     finally:
         bar.close()
     result = {

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .interrupt import Interrupted, check, deferred, remove_temps
 from .io import InputError, sha256_file
 
 
@@ -344,6 +345,7 @@ def label_shard(heatmap_fn, shards, shard: int, cfg: AdaptationConfig, device: t
     out: dict[str, list] = {}
     step = max(1, cfg.images_per_batch)
     for b in range(start, start + n, step):
+        check()  # a SIGTERM / SIGINT is taken between batches (hybridpoint.interrupt)
         samples = [shards.sample(i) for i in range(b, min(b + step, start + n))]
         ids = [int(s["index"]) for s in samples]
         for name, arr in _label_samples(heatmap_fn, shards.kind, samples, ids, cfg, device).items():
@@ -376,7 +378,8 @@ def label_set(checkpoint: str | Path, set_dir: str | Path, out_dir: str | Path, 
     config) is skipped; a label file made by another detector or config is an error
     (label into a fresh folder). Images (``images`` sets) or the fisheye image and each
     of the K views (``hybrid`` sets) are labelled; fisheye labels stay inside the
-    camera's valid region.
+    camera's valid region. SIGTERM / SIGINT stop it between batches, dropping the shard in
+    progress (``hybridpoint.interrupt``); the same command resumes.
     """
     from tqdm import tqdm
 
@@ -390,6 +393,7 @@ def label_set(checkpoint: str | Path, set_dir: str | Path, out_dir: str | Path, 
             f"{set_dir}: Homographic Adaptation labels images or hybrid sets, this is a '{shards.kind}' set"
         )
     out_dir = Path(out_dir)
+    remove_temps(out_dir)  # label files a killed run was writing (the folder is this set's labels alone)
     digest = sha256_file(checkpoint)
     config = to_dict(cfg)
     todo = []
@@ -406,11 +410,17 @@ def label_set(checkpoint: str | Path, set_dir: str | Path, out_dir: str | Path, 
     device = resolve_device(cfg.device)
     fn = detector_heatmap_fn(load_detector(checkpoint, device), device, cfg.amp)
     total = sum(shards.index["shards"][j]["count"] for j in todo)
-    with tqdm(total=total, desc="homographic adaptation", unit="img", file=sys.stderr, disable=None) as bar:
-        for j in todo:
-            e = shards.index["shards"][j]
-            arrays = label_shard(fn, shards, j, cfg, device, bar)
-            write_labels(label_path(out_dir, e["name"]), shards.kind, arrays, e["sha256"], digest, config)
+    bar = tqdm(total=total, desc="homographic adaptation", unit="img", file=sys.stderr, disable=None)
+    try:
+        with deferred(), bar:
+            for j in todo:
+                e = shards.index["shards"][j]
+                arrays = label_shard(fn, shards, j, cfg, device, bar)
+                write_labels(label_path(out_dir, e["name"]), shards.kind, arrays, e["sha256"], digest, config)
+    except Interrupted as e:
+        n = len(shards.index["shards"])
+        done = sum(label_path(out_dir, x["name"]).exists() for x in shards.index["shards"])
+        raise e.annotate(where=f"with {done} of {n} label files written") from None
     return out_dir
 
 

@@ -32,6 +32,10 @@ One step, for one hybrid sample (fisheye F, views V_1..V_K with K_k, H_k):
 
 Batch norm stays in eval mode (running statistics of the pretrained network): one
 fisheye image per step is too small a batch to re-estimate them.
+
+SIGTERM / SIGINT (``hybridpoint.interrupt``) finish the step in progress, write a
+checkpoint at it and stop; ``--resume`` continues bit for bit (every draw of step s comes
+from (seed, s)).
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import interrupt
 from .geometry.warp import down_coords, up_coords, upsample
 from .io import InputError, atomic_path, truncate_metrics, write_json_atomic
 from .models.checkpoint import CHECKPOINT_FORMAT
@@ -215,6 +220,7 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
 def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, progress: bool = True) -> Path:
     """Fine-tune; writes ``out_dir/checkpoint.pt`` (atomic, every ``checkpoint_every`` steps),
     ``metrics.jsonl`` and ``config.json``. Returns the checkpoint path."""
+    import contextlib
     import copy
 
     import torch
@@ -258,6 +264,7 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, pro
         return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
 
     ckpt_path = out_dir / "checkpoint.pt"
+    interrupt.remove_temps(out_dir, ["checkpoint.pt", "metrics.jsonl", "config.json"])  # of a killed run
     start = 0
     if resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
@@ -270,43 +277,49 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, pro
     log = (out_dir / "metrics.jsonl").open("a")
     t0 = time.time()
     acc: dict[str, float] = {}
-    for step in range(start, cfg.steps):
-        epoch, pos = divmod(step, len(index))
-        perm = np.random.default_rng([cfg.seed, epoch]).permutation(len(index))
-        si, sj = index[perm[pos]]
-        sample = sets[si].sample(sj)
-        rng = _sample_rng(cfg.seed, step)
-        for g in opt.param_groups:
-            g["lr"] = lr_at(step)
-        loss, parts = step_loss(student, teacher, sample, cfg, rng)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
-        opt.step()
-        for k, v in parts.items():
-            acc[k] = acc.get(k, 0.0) + v
-        bar.update(1)
-        done = step + 1
-        if done % cfg.log_every == 0 or done == cfg.steps:
-            n = cfg.log_every if done % cfg.log_every == 0 else done % cfg.log_every
-            rec = {
-                "step": done,
-                "lr": lr_at(step),
-                "elapsed_s": round(time.time() - t0, 1),
-                **{k: v / n for k, v in acc.items()},
-            }
-            log.write(json.dumps(rec) + "\n")
-            log.flush()
-            bar.set_postfix(desc=f"{rec['desc']:.3f}", det=f"{rec['det']:.4f}")
-            acc = {}
-        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-            model = HybridAliked(student, cfg.inference)
-            with atomic_path(ckpt_path) as tmp:
-                torch.save(
-                    {**model.checkpoint_dict(recipe=to_dict(cfg)), "optimizer": opt.state_dict(), "step": done}, tmp
-                )
-    bar.close()
-    log.close()
+    nacc = 0  # steps summed in acc (since the last row, or since the resume)
+
+    def save(done: int) -> None:
+        model = HybridAliked(student, cfg.inference)
+        with atomic_path(ckpt_path) as tmp:
+            torch.save({**model.checkpoint_dict(recipe=to_dict(cfg)), "optimizer": opt.state_dict(), "step": done}, tmp)
+
+    # a SIGTERM / SIGINT ends the step in progress; the step is logged and checkpointed, then the run stops
+    with interrupt.deferred(), contextlib.closing(log), contextlib.closing(bar):
+        for step in range(start, cfg.steps):
+            epoch, pos = divmod(step, len(index))
+            perm = np.random.default_rng([cfg.seed, epoch]).permutation(len(index))
+            si, sj = index[perm[pos]]
+            sample = sets[si].sample(sj)
+            rng = _sample_rng(cfg.seed, step)
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step)
+            loss, parts = step_loss(student, teacher, sample, cfg, rng)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
+            opt.step()
+            for k, v in parts.items():
+                acc[k] = acc.get(k, 0.0) + v
+            nacc += 1
+            bar.update(1)
+            done = step + 1
+            stop = interrupt.requested()
+            if done % cfg.log_every == 0 or done == cfg.steps or stop:
+                rec = {
+                    "step": done,
+                    "lr": lr_at(step),
+                    "elapsed_s": round(time.time() - t0, 1),
+                    **{k: v / nacc for k, v in acc.items()},
+                }
+                log.write(json.dumps(rec) + "\n")
+                log.flush()
+                bar.set_postfix(desc=f"{rec['desc']:.3f}", det=f"{rec['det']:.4f}")
+                acc, nacc = {}, 0
+            if done % cfg.checkpoint_every == 0 or done == cfg.steps or stop:
+                save(done)
+            if stop:
+                interrupt.stop(stop, where=f"at step {done}")
     return ckpt_path
 
 

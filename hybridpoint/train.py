@@ -17,7 +17,12 @@ on GPUs; shards split across ranks; the older ``-m hybridpoint.train ...`` still
 works). Determinism: the data order of epoch e is a permutation drawn from (seed,
 rank, e), and every sample's augmentation and label draws come from (seed, epoch,
 index), so a resumed run continues at the exact batch and reproduces the
-uninterrupted run's losses. This module is the library; ``hybridpoint.cli.train``
+uninterrupted run's losses. SIGTERM / SIGINT (``hybridpoint.interrupt``) finish the step in
+progress, write a checkpoint at it and stop (under torchrun every rank stops at the same
+step: the stop is agreed on in the all-reduce each step already does, and rank 0 writes
+the checkpoint before any rank leaves); ``--resume`` continues. A run killed outright
+resumes from its last checkpoint (written atomically; the temporaries of a killed write are
+removed on resume). This module is the library; ``hybridpoint.cli.train``
 parses the command line and calls ``train`` (the CLI imports this module, never the
 other way round).
 """
@@ -39,6 +44,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from . import interrupt
 from .augment import AugmentConfig, augment
 from .config import to_dict
 from .io import InputError, truncate_metrics, write_bytes_atomic, write_json_atomic
@@ -354,7 +360,13 @@ def make_loader(dataset, cfg: TrainConfig, dist_info: DistInfo, device: torch.de
     sampler = EpochBatchSampler(len(dataset), cfg.data.batch_size, cfg.seed, dist_info.rank, start_step)
     kw = {}
     if cfg.data.workers > 0:
-        kw = dict(persistent_workers=True, prefetch_factor=cfg.data.prefetch_factor)
+        # the workers ignore SIGINT and a first SIGTERM (sent to the whole process group): the
+        # training process finishes its step and shuts them down itself
+        kw = dict(
+            persistent_workers=True,
+            prefetch_factor=cfg.data.prefetch_factor,
+            worker_init_fn=interrupt.loader_worker_signals,
+        )
     loader = torch.utils.data.DataLoader(
         dataset, batch_sampler=sampler, num_workers=cfg.data.workers, pin_memory=device.type == "cuda", **kw
     )
@@ -589,6 +601,7 @@ class TrainRun:
     sched: object
     run_dir: Path
     step: int = 0
+    stop_signal: int = 0  # a stop every rank agreed on (SIGTERM / SIGINT), 0 = none
 
 
 def _check_architecture(path: Path, ckpt: dict, net: nn.Module, cfg: TrainConfig) -> None:
@@ -621,6 +634,8 @@ def _prepare(cfg: TrainConfig, run_dir: Path, resume: bool) -> TrainRun:
     opt, sched = make_optimizer(net, cfg.optim, cfg.steps)
     run = TrainRun(cfg, dist_info, device, net, net, opt, sched, run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
+    if dist_info.main:  # what a killed run was writing (never loaded: it has no final name)
+        interrupt.remove_temps(run_dir, ["checkpoint.pt", "metrics.jsonl", "config.json"])
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path)
         _check_architecture(ckpt_path, ckpt, net, cfg)
@@ -653,7 +668,13 @@ def _train_step(run: TrainRun, batch: dict) -> dict[str, float]:
         parts = compute_losses(run.net, batch, run.cfg.stage, run.cfg.loss, gen)
     values = torch.stack([parts[k].detach().float() for k in sorted(parts)])
     bad = (~torch.isfinite(values)).any().float().reshape(1)
-    if _all_reduce(bad, run.dist).item() > 0:
+    if run.dist.world_size > 1:  # one all-reduce: any rank's non-finite loss, any rank's stop signal
+        stop = torch.tensor([float(interrupt.requested() or 0)], device=bad.device)
+        flags = _all_reduce(torch.cat([bad, stop]), run.dist, torch.distributed.ReduceOp.MAX).tolist()
+        run.stop_signal = int(flags[1])
+    else:
+        flags = bad.tolist()
+    if flags[0] > 0:
         ckpt = run.run_dir / "checkpoint.pt"
         kept = f"last good checkpoint: {ckpt}" if ckpt.exists() else "no checkpoint had been written yet"
         raise NonFiniteLoss(
@@ -719,12 +740,19 @@ def _loop(run: TrainRun, loader, sampler, metrics: MetricsLog, stop_at: int) -> 
                 for k, v in vals.items():
                     sums[k] = sums.get(k, 0.0) + v
                 n += 1
-                if run.step % run.cfg.log_every == 0 or run.step == stop_at:
+                # a stop: the step is done; checkpoint it (one process: at the step a signal came in;
+                # several: at the step whose all-reduce saw one on any rank)
+                stop = run.stop_signal if run.dist.world_size > 1 else interrupt.requested() or 0
+                if run.step % run.cfg.log_every == 0 or run.step == stop_at or stop:
                     metrics.write(_log_row(run, sums, n, wait, time.perf_counter() - t0, lr))
                     bar.set_postfix(loss=f"{sums['loss'] / n:.4g}")
                     sums, n, wait, t0 = {}, 0, 0.0, time.perf_counter()
-                if run.step % run.cfg.checkpoint_every == 0 or run.step == stop_at:
+                if run.step % run.cfg.checkpoint_every == 0 or run.step == stop_at or stop:
                     _save(run, sampler)
+                if stop:
+                    if run.dist.world_size > 1:
+                        torch.distributed.barrier()  # rank 0's checkpoint is complete before any rank leaves
+                    interrupt.stop(stop, where=f"at step {run.step}")
         finally:
             bar.close()
 
@@ -761,18 +789,21 @@ def run_training(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, st
         write_json_atomic(run_dir / "config.json", to_dict(cfg))
     loader, sampler = make_loader(dataset, cfg, run.dist, run.device, run.step)
     metrics = MetricsLog(run_dir, run.step, cfg.tensorboard, run.dist.main)
-    try:
-        if run.step < stop_at:
-            _loop(run, loader, sampler, metrics, stop_at)
-    finally:
-        metrics.close()
-    if run.dist.world_size > 1:
-        # DDP broadcasts rank 0's buffers (batch-norm statistics) at every forward, so rank 0's
-        # are the run's; after the last step every rank takes them (and rank 0's checkpoint is
-        # complete before anyone returns)
-        for b in run.model.buffers():
-            torch.distributed.broadcast(b, 0)
-        torch.distributed.barrier()
+    # SIGTERM / SIGINT from here on end the step in progress (the loop stops at its end); one
+    # that comes after the last step's check is raised when the block ends, after the collectives
+    with interrupt.deferred():
+        try:
+            if run.step < stop_at:
+                _loop(run, loader, sampler, metrics, stop_at)
+        finally:
+            metrics.close()
+        if run.dist.world_size > 1:
+            # DDP broadcasts rank 0's buffers (batch-norm statistics) at every forward, so rank 0's
+            # are the run's; after the last step every rank takes them (and rank 0's checkpoint is
+            # complete before anyone returns)
+            for b in run.model.buffers():
+                torch.distributed.broadcast(b, 0)
+            torch.distributed.barrier()
     return run
 
 

@@ -219,4 +219,4 @@ def final_screen(out: Path, summary: dict) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    st.cli(main)

@@ -24,7 +24,6 @@ test set against SIFT, ORB, AKAZE and BRISK. Hyper-parameters are ``configs/pape
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -280,4 +279,4 @@ def quick_sizes() -> dict:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    steps.cli(main)

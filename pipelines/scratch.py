@@ -337,4 +337,4 @@ def train_model(
 
 
 if __name__ == "__main__":
-    main()
+    steps.cli(main)

@@ -266,4 +266,4 @@ def main(out: Path, panoramas: Path | None, write_docs: bool, install: bool, qui
 
 
 if __name__ == "__main__":
-    main()
+    steps.cli(main)

@@ -4,14 +4,22 @@ A step is skipped when its output is already complete (a shard set's index.json,
 run's final checkpoint, a fisheye folder's manifest), so an interrupted pipeline
 resumes where it stopped. Every command is printed as a user would type it, so a
 recipe doubles as documentation of the command line.
+
+A pipeline runs under ``cli`` (``hybridpoint.cli.common.run_cli``): SIGTERM or SIGINT
+to the pipeline is passed on to the step's command, which stops cleanly (its own resume
+line is left out); the pipeline waits for it, prints one line ``pipeline: stopped by
+SIGTERM in '<step>'; resume with: python -m pipelines.<name> ...`` and exits 143 / 130.
+A step's command stopped by a signal of its own stops the pipeline the same way.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -39,13 +47,41 @@ def torchrun(nproc: int) -> list[str]:
     ]
 
 
+def cli(command) -> None:
+    """Run a pipeline's click command: errors and stops as every command of the project
+    reports them (see the module docstring)."""
+    from hybridpoint.cli.common import run_cli
+
+    run_cli(command, "pipeline", resume=pipeline_command())
+
+
+def pipeline_command() -> str:
+    """``python -m pipelines.<name> ARGS``: the pipeline as it was started (a rerun resumes)."""
+    main = sys.modules.get("__main__")
+    name = getattr(getattr(main, "__spec__", None), "name", None) or Path(sys.argv[0]).stem
+    return shlex.join(["python", "-m", name, *sys.argv[1:]])
+
+
 def run(tool: str, *args, log: Path | None = None, argv: list[str] | None = None) -> None:
     """Run ``tool args...`` (``argv`` replaces the tool's entry point); a failure stops the
-    pipeline with the tool's exit code."""
+    pipeline with the tool's exit code, a stop (SIGTERM / SIGINT) stops it cleanly."""
+    from hybridpoint.interrupt import Interrupted, stop
+
     args = [str(a) for a in args]
     print(f"\n$ {tool} {shlex.join(args)}", flush=True)
     t0 = time.perf_counter()
-    rc = subprocess.call((argv or ENTRY[tool]) + args)
+    step = f"{tool} {args[0] if args else ''}".strip()
+    # the step's own resume line is left out: the pipeline prints the one to use
+    proc = subprocess.Popen((argv or ENTRY[tool]) + args, env={**os.environ, "HYBRIDPOINT_NO_RESUME_LINE": "1"})
+    try:
+        rc = proc.wait()
+    except Interrupted as e:  # passed on (Ctrl-C reached it already: a second one is ignored), then waited for
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(e.signum)
+        proc.wait()
+        raise e.annotate(where=f"in '{step}'") from None
+    if rc in (128 + signal.SIGTERM, 128 + signal.SIGINT, -signal.SIGTERM, -signal.SIGINT):
+        stop(abs(rc) % 128, where=f"in '{step}'")
     if rc != 0:
         print(f"pipeline: '{tool} {args[0] if args else ''}' failed with exit code {rc}", file=sys.stderr)
         sys.exit(rc)

@@ -3,8 +3,11 @@
 Commands raise :class:`hybridpoint.io.InputError` for bad input; ``run_cli`` prints
 ``<prog>: error: <message>`` on one line and exits 2 (click's own usage errors also
 exit 2), and so it does for an ``OSError`` (``<file>: <reason>``: a read-only output
-folder, a full disk). Modules that define commands are imported only when the command runs, so
-``hybrid-datagen --help`` stays fast and does not import torch.
+folder, a full disk). SIGTERM and SIGINT stop a command by ``hybridpoint.interrupt.Interrupted``;
+``run_cli`` prints ``<prog>: stopped by SIGTERM ...; resume with: <command>`` on one line
+(rank 0 only under torchrun) and exits 143 (SIGTERM) or 130 (SIGINT). Modules that
+define commands are imported only when the command runs, so ``hybrid-datagen --help``
+stays fast and does not import torch.
 
 Config options (``config_option``): an option that sets keys of the command's config
 dataclass. Its click default is None, so the function sees None unless the user gave
@@ -17,6 +20,7 @@ one home of the default; a CLI module need not import torch to show it).
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -24,6 +28,7 @@ from typing import Any
 import click
 from click.core import ParameterSource
 
+from .. import interrupt
 from ..io import InputError, os_error_line
 
 
@@ -47,10 +52,18 @@ class LazyGroup(click.Group):
         return super().get_command(ctx, name)
 
 
-def run_cli(cmd: click.Command, prog: str, argv=None) -> None:
-    """Run a click command; InputError or OSError -> one line on stderr and exit 2."""
+def run_cli(cmd: click.Command, prog: str, argv=None, resume: str | None = None) -> None:
+    """Run a click command; InputError -> one line on stderr and exit 2; SIGTERM / SIGINT ->
+    the resume line and exit 143 / 130 (``resume``: the command that continues, when it is
+    not the command line as typed; see ``hybridpoint.interrupt``)."""
     try:
-        rv = cmd.main(args=argv, prog_name=prog, standalone_mode=False)
+        with interrupt.handling():
+            rv = cmd.main(args=argv, prog_name=prog, standalone_mode=False)
+    except interrupt.Interrupted as e:
+        e.annotate(resume=resume or "")
+        if interrupt.resume_line_wanted() and int(os.environ.get("RANK", "0") or 0) == 0:
+            click.echo(e.line(prog), err=True)
+        sys.exit(e.exit_code)
     except InputError as e:
         click.echo(f"{prog}: error: {e}", err=True)
         sys.exit(2)

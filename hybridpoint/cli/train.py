@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import sys
 from pathlib import Path
 
@@ -112,6 +113,7 @@ def train_cmd(config_path, out, resume, stop_at, **_):
       torchrun --nproc_per_node 2 -m hybridpoint.cli.train train --shards runs/shapes --out runs/ddp
     """
     from ..config import merge, resolve
+    from ..interrupt import Interrupted
     from ..io import read_json
     from ..train import NonFiniteLoss, TrainConfig, train
 
@@ -121,6 +123,8 @@ def train_cmd(config_path, out, resume, stop_at, **_):
     cfg = resolve(base, config_path, given_flags())
     try:
         path = train(cfg, out, resume=resume, stop_at=stop_at)
+    except Interrupted as e:
+        raise e.annotate(resume=resume_command(out, "train")) from None
     except NonFiniteLoss as e:
         click.echo(f"hybrid-train: error: {e}", err=True)
         sys.exit(3)
@@ -217,6 +221,7 @@ def finetune_cmd(config_path, out, resume, **_):
     """
     from ..config import merge, resolve
     from ..finetune import FinetuneConfig, finetune
+    from ..interrupt import Interrupted
     from ..io import read_json
 
     base = FinetuneConfig()
@@ -225,7 +230,10 @@ def finetune_cmd(config_path, out, resume, **_):
         saved.pop("init_resolved", None)
         base = merge(base, saved, str(out / "config.json"))
     cfg = resolve(base, config_path, given_flags())
-    click.echo(str(finetune(cfg, out, resume=resume)))
+    try:
+        click.echo(str(finetune(cfg, out, resume=resume)))
+    except Interrupted as e:
+        raise e.annotate(resume=resume_command(out, "finetune")) from None
 
 
 @cli.command("calibrate", context_settings=CONTEXT)
@@ -319,6 +327,45 @@ def model_info_cmd(presets, size, as_json):
         click.echo(json.dumps(summaries, indent=2))
     else:
         click.echo("\n".join(format_summary(s) for s in summaries))
+
+
+def resume_command(out: Path, command: str) -> str:
+    """The command that continues a stopped run in ``out`` (``train``: under the same torchrun
+    launch when it ran under torchrun; the launcher's options are read from its command line)."""
+    tail = ["--out", str(out), "--resume"]
+    if not (out / "config.json").is_file():  # stopped before the run was set up: the command as typed
+        return ""
+    if command != "train":
+        return shlex.join(["hybrid-train", command, *tail])
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or "TORCHELASTIC_RUN_ID" not in os.environ:
+        return shlex.join(["hybrid-train", *tail])
+    launcher = _launcher_args()
+    if launcher is None:
+        nproc = os.environ.get("LOCAL_WORLD_SIZE", os.environ["WORLD_SIZE"])
+        launcher = ["torchrun", "--nproc_per_node", nproc]
+    return shlex.join([*launcher, "-m", "hybridpoint.cli.train", "train", *tail])
+
+
+def _launcher_args() -> list[str] | None:
+    """torchrun's own options (``torchrun OPTIONS -m hybridpoint.cli.train ...``), from the
+    command line of the launcher (this rank's parent; Linux /proc); None if unreadable."""
+    try:
+        raw = Path(f"/proc/{os.getppid()}/cmdline").read_bytes()
+    except OSError:
+        return None
+    args = [a.decode(errors="replace") for a in raw.split(b"\0") if a]
+    if len(args) > 2 and args[1:3] == ["-m", "torch.distributed.run"]:
+        args = ["torchrun", *args[3:]]
+    elif len(args) > 1 and Path(args[1]).name == "torchrun":  # python .../bin/torchrun ...
+        args = ["torchrun", *args[2:]]
+    elif args and Path(args[0]).name == "torchrun":
+        args = ["torchrun", *args[1:]]
+    else:
+        return None
+    for i in range(1, len(args) - 1):
+        if args[i] == "-m" and args[i + 1] in ("hybridpoint.cli.train", "hybridpoint.train"):
+            return args[:i]
+    return None
 
 
 def main(argv=None):

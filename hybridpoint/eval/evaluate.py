@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import to_dict
+from ..interrupt import remove_temps
 from ..io import InputError, atomic_path, write_json_atomic, write_png_atomic, write_text_atomic
 from . import metrics
 from .methods import Features, Method, MethodConfig, build_method, parse_methods
@@ -180,6 +181,8 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
     methods = [build_method(s, cfg.method) for s in specs]
     set_digest = hashlib.sha256((Path(set_dir) / "index.json").read_bytes()).hexdigest()
     caches = [FeatureCache(out_dir / "features", m, set_digest, cfg.chunk) for m in methods]
+    for d in (out_dir, out_dir / "figures", *(c.dir for c in caches)):  # what a killed run was writing
+        remove_temps(d)
     fig_samples = set(figure_selection(n, cfg.figures))
     fig_rows: dict[str, list] = {}  # "<index>_<pair id>" -> one row per method
 

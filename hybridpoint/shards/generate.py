@@ -7,6 +7,13 @@ complete file and a rerun keeps it (after checking its kind, count and config). 
 makes the whole set writes the data card, then ``index.json`` last; each slice of a job
 array writes ``index.part-<I>-of-<N>.json`` instead and ``merge_index`` turns those into
 ``index.json``. The bytes do not depend on the number of workers or slices.
+
+Interruption (``hybridpoint.interrupt``): SIGTERM / SIGINT are taken between samples and
+while waiting on the pool, and drop the shards in progress; the workers (which ignore
+SIGINT, so Ctrl-C is the parent's alone) are killed and the temporaries of the unfinished
+shards removed. A run that makes the whole set
+removes every temporary an earlier, killed run left in the folder (index.json's and the
+card's too); a slice removes its own shards' and partial index's.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import interrupt
 from ..io import InputError, read_json, sha256_file, write_bytes_atomic
 from .format import (
     FORMAT,
@@ -77,6 +85,7 @@ _counter = None  # per-worker shared sample counter (set by the pool initializer
 def _init_worker(counter) -> None:
     global _counter
     _counter = counter
+    interrupt.worker_signals()  # Ctrl-C is the parent's; SIGTERM ends the worker
     # One thread per worker process: the pool is the parallelism; library thread pools
     # on top of it (BLAS, OpenMP, OpenCV) would oversubscribe the cores.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
@@ -221,9 +230,11 @@ def _generate(
         if index["kind"] != kind or index["count"] != count or config_to_json(index["config"]) != cfg_json:
             raise InputError(f"{out_dir / INDEX}: a different set is already complete here; use an empty folder")
         return index
-    for i in mine:  # temporaries of an interrupted run of this slice
-        for tmp in out_dir.glob(f".{Path(shard_name(i)).stem}.*.tmp.h5"):
-            tmp.unlink(missing_ok=True)
+    # temporaries of an interrupted run: the whole folder is this run's, or a slice's own files
+    if num_shards == 1:
+        interrupt.remove_temps(out_dir)
+    else:
+        interrupt.remove_temps(out_dir, [shard_name(i) for i in mine] + [part_name(shard_index, num_shards)])
 
     entries: dict[int, dict] = {}
     todo = []
@@ -236,7 +247,14 @@ def _generate(
             todo.append((str(out_dir), kind, i, start, stop, make_sample, cfg))
     total = sum(plan[i][1] - plan[i][0] for i in mine)
     done = total - sum(j[4] - j[3] for j in todo)
-    _run_jobs(todo, workers, start_method, entries, total, done, desc)
+    try:
+        _run_jobs(todo, workers, start_method, entries, total, done, desc)
+    except interrupt.Interrupted as e:
+        written = sum((out_dir / shard_name(i)).exists() for i in mine)
+        e.annotate(where=f"with {written} of {len(mine)} shards written")
+        raise
+    finally:  # a pool stopped mid-shard (its workers are gone by now) leaves their temporaries
+        interrupt.remove_temps(out_dir, [shard_name(j[2]) for j in todo if j[2] not in entries])
 
     part = [entries[i] for i in mine]
     if num_shards == 1:
@@ -263,26 +281,33 @@ def _run_jobs(todo: list, workers: int, start_method: str, entries: dict, total:
     from tqdm import tqdm
 
     bar = tqdm(total=total, initial=done, desc=desc, unit="sample", disable=None, dynamic_ncols=True)
+    # a SIGTERM / SIGINT is taken between samples (here) or while waiting on the pool, never
+    # inside the pool's locks
     try:
-        if workers == 1 or len(todo) <= 1:
-            for job in todo:
-                entries[job[2]] = _make_shard_local(job, bar)
-            return
-        import multiprocessing as mp
+        with interrupt.deferred():
+            if workers == 1 or len(todo) <= 1:
+                for job in todo:
+                    entries[job[2]] = _make_shard_local(job, bar)
+                return
+            import multiprocessing as mp
 
-        ctx = mp.get_context(start_method)
-        counter = ctx.Value("q", 0)
-        with ctx.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(counter,)) as pool:
-            pending = {job[2]: pool.apply_async(_make_shard, (job,)) for job in todo}
+            ctx = mp.get_context(start_method)
+            counter = ctx.Value("q", 0)
             seen = 0
-            while pending:
-                for i in [i for i, r in pending.items() if r.ready()]:
-                    entries[i] = pending.pop(i).get()  # re-raises a worker's exception
-                now = counter.value
+
+            def progress():
+                nonlocal seen
+                now = counter.get_obj().value  # not under its lock: a worker killed holding it must not stop us
                 bar.update(now - seen)
                 seen = now
-                if pending:  # block on a shard (not sleep): the end of the run is seen at once
-                    next(iter(pending.values())).wait(0.05)
+
+            # workers that start with SIGINT ignored; a stop kills them (interrupt.pool_map)
+            work = interrupt.pool_map(
+                ctx, min(workers, len(todo)), _make_shard, todo, _init_worker, (counter,), progress
+            )
+            for k, entry in work:  # a worker's exception is raised here
+                entries[todo[k][2]] = entry
+                progress()
     finally:
         bar.close()
 
@@ -291,6 +316,7 @@ def _make_shard_local(job: tuple, bar) -> dict:
     out_dir, kind, i, start, stop, make_sample, config = job
     samples = []
     for j in range(start, stop):
+        interrupt.check()
         samples.append(make_sample(j))
         bar.update(1)
     return write_shard(Path(out_dir) / shard_name(i), kind, stack_samples(kind, samples), config)
@@ -347,6 +373,7 @@ def merge_index(set_dir: str | os.PathLike, card_writer: CardWriter | None = Non
                 f"{path}: sha256 differs from its partial index (corrupt); delete it and rerun slice {i % n_slices}"
             )
         entries.append({"name": name, "count": e["count"], "bytes": e["bytes"], "sha256": e["sha256"]})
+    interrupt.remove_temps(set_dir)  # of an interrupted merge (index.json's, the card's); every slice is done
     index = new_index(first["kind"], entries, first["config"])
     _finish_set(set_dir, index, card_writer, first.get("card_facts"))
     return index
