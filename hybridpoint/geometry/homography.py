@@ -36,6 +36,7 @@ import numpy as np
 
 from ..io import InputError
 from .cameras import CameraModel
+from .cameras.base import vector_norm
 
 PARAM_NAMES = ("a", "sx", "sy", "kx", "ky", "hx", "hy", "tx", "ty")
 
@@ -228,7 +229,7 @@ def perspective_rays(x2, K, H) -> np.ndarray:
     """Perspective pixels (..., 2) -> unit rays (..., 3) r ~ H^-1 K^-1 [x2, 1] (sign as stored)."""
     M = np.linalg.inv(np.asarray(K, dtype=np.float64) @ np.asarray(H, dtype=np.float64))
     r = _homogeneous(x2) @ M.T
-    return r / np.linalg.norm(r, axis=-1, keepdims=True)
+    return r / vector_norm(r)
 
 
 def perspective_to_fisheye(x2, camera: CameraModel, K, H) -> tuple[np.ndarray, np.ndarray]:
@@ -488,7 +489,8 @@ def view_table(camera: CameraModel, K, H, size, step: int = 1) -> np.ndarray:
     M = np.linalg.inv(np.asarray(K, dtype=np.float64) @ np.asarray(H, dtype=np.float64))
     rays = _node_grid(int(w), int(h), int(step)) @ M.T  # M [u, v, 1]; project normalises
     x1, ok = camera.project(rays)
-    g = np.where(ok[..., None], x1, np.nan).astype(np.float32)  # project's pixels are NaN/inf only where not ok
+    # project's pixels are NaN/inf only where not ok; the where is a copy when every node is valid
+    g = x1.astype(np.float32) if ok.all() else np.where(ok[..., None], x1, np.nan).astype(np.float32)
     if step == 1:
         return g
     # x first on the nodes (the small array), then y straight into the (h, w, 2) table

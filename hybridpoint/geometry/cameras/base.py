@@ -48,9 +48,60 @@ def _as_points(a, last: int, name: str) -> np.ndarray:
     return a
 
 
+def vector_norm(v: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(v, axis=-1, keepdims=True)``, bit for bit, for float64 vectors (..., 3).
+
+    np.linalg.norm squares the array and sums the last axis with ``np.add.reduce``, which
+    adds a short axis left to right: sqrt((x*x + y*y) + z*z). The same operations in the
+    same order on the three components avoid the slow reduction over an axis of length 3
+    (tests/hybridpoint/geometry/test_cameras_fast.py checks the bits). Other shapes and
+    dtypes go to np.linalg.norm itself.
+    """
+    if v.ndim < 2 or v.shape[-1] != 3 or v.dtype != np.float64:
+        return np.linalg.norm(v, axis=-1, keepdims=True)
+    x, y, z = np.moveaxis(v, -1, 0)
+    s = x * x
+    s += y * y
+    s += z * z
+    return np.sqrt(s, out=s)[..., None]
+
+
 def normalize(v: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    n = vector_norm(v)
     return v / np.where(n > 0, n, 1.0)
+
+
+def _c_contiguous(a: np.ndarray) -> np.ndarray:
+    """``np.ascontiguousarray(a)``; a planar (..., k) view is copied plane by plane (a bit copy, faster)."""
+    if a.flags.c_contiguous or a.ndim < 2:
+        return np.ascontiguousarray(a)
+    out = np.empty(a.shape, a.dtype)
+    for j in range(a.shape[-1]):
+        out[..., j] = a[..., j]
+    return out
+
+
+def _unit_rays(v: np.ndarray) -> np.ndarray:
+    """``normalize(v)`` of float64 rays (..., 3), bit for bit, stored planar.
+
+    The result is a (..., 3) view of (3, ...) memory, so each component ``rays[..., j]``
+    that a model's ``_project`` reads is a contiguous array (its element-wise formulas run
+    several times faster than on every third element). The values are those of
+    ``normalize``: the same norm, the same ``where`` and the same divisions.
+    """
+    if v.ndim < 2 or v.shape[-1] != 3 or v.dtype != np.float64:
+        return normalize(v)
+    c = np.empty((3,) + v.shape[:-1])
+    for j in range(3):  # plane by plane: faster than numpy's transposing copy
+        c[j] = v[..., j]
+    x, y, z = c
+    s = x * x
+    s += y * y
+    s += z * z
+    n = np.sqrt(s, out=s)
+    d = np.where(n > 0, n, 1.0)
+    np.divide(c, d, out=c)
+    return np.moveaxis(c, 0, -1)
 
 
 def _require(cond: bool, model: str, msg: str) -> None:
@@ -58,9 +109,14 @@ def _require(cond: bool, model: str, msg: str) -> None:
         raise CameraError(f"{model} camera: {msg}")
 
 
-def _theta_of(rays: np.ndarray) -> np.ndarray:
-    """Angle (rad) of unit rays (..., 3) off +z, accurate near the axis too."""
-    return np.arctan2(np.hypot(rays[..., 0], rays[..., 1]), rays[..., 2])
+def _theta_of(rays: np.ndarray, rxy: np.ndarray | None = None) -> np.ndarray:
+    """Angle (rad) of unit rays (..., 3) off +z, accurate near the axis too.
+
+    ``rxy``: hypot(x, y) of the rays when the caller has it already.
+    """
+    if rxy is None:
+        rxy = np.hypot(rays[..., 0], rays[..., 1])
+    return np.arctan2(rxy, rays[..., 2])
 
 
 def _radial_rays(mx: np.ndarray, my: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -71,13 +127,29 @@ def _radial_rays(mx: np.ndarray, my: np.ndarray, theta: np.ndarray) -> np.ndarra
     return np.stack([np.where(r > 0, mx / safe, 0.0) * s, np.where(r > 0, my / safe, 0.0) * s, np.cos(theta)], axis=-1)
 
 
-def _radial_pixels(rays: np.ndarray, r: np.ndarray, fx, fy, cx, cy) -> np.ndarray:
-    """Pixels at normalised radius ``r`` in the azimuth of each ray; the centre on the axis."""
-    rxy = np.hypot(rays[..., 0], rays[..., 1])
-    safe = np.where(rxy > 0, rxy, 1.0)
-    ux = np.where(rxy > 0, rays[..., 0] / safe, 0.0)
-    uy = np.where(rxy > 0, rays[..., 1] / safe, 0.0)
-    return np.stack([fx * r * ux + cx, fy * r * uy + cy], axis=-1)
+def _radial_pixels(rays: np.ndarray, r: np.ndarray, fx, fy, cx, cy, rxy: np.ndarray | None = None) -> np.ndarray:
+    """Pixels at normalised radius ``r`` in the azimuth of each ray; the centre on the axis.
+
+    ``rxy``: hypot(x, y) of the rays when the caller has it already. The pixels come back
+    as a (..., 2) view of planar (2, ...) memory (``CameraModel.project`` makes them
+    contiguous after its bounds test, which reads the two planes).
+    """
+    if rxy is None:
+        rxy = np.hypot(rays[..., 0], rays[..., 1])
+    off_axis = rxy > 0
+    everywhere = bool(off_axis.all())  # then np.where(off_axis, a, b) is a
+    safe = rxy if everywhere else np.where(off_axis, rxy, 1.0)
+    r = np.asarray(r)
+    out = np.empty((2,) + np.broadcast_shapes(rxy.shape, r.shape))
+    fr = None
+    for j, (f, c) in enumerate(((fx, cx), (fy, cy))):
+        u = rays[..., j] / safe
+        if not everywhere:
+            u = np.where(off_axis, u, 0.0)
+        if fr is None or f != fx:  # f * r once when fy == fx: the same product
+            fr = f * r
+        np.add(fr * u, c, out=out[j, ...])
+    return np.moveaxis(out, 0, -1)
 
 
 def _first_nonpositive(values: np.ndarray, grid: np.ndarray, default: float) -> float:
@@ -183,11 +255,12 @@ class CameraModel(abc.ABC):
 
     def project(self, rays) -> tuple[np.ndarray, np.ndarray]:
         """Rays (..., 3) (any non-zero length) -> pixels (..., 2) float64, valid (...,) bool."""
-        rays = normalize(_as_points(rays, 3, "rays"))
+        rays = _unit_rays(_as_points(rays, 3, "rays"))
         with np.errstate(all="ignore"):
             px, ok = self._project(rays)
-        ok = ok & np.all(np.isfinite(px), axis=-1) & self.in_image(px)
-        return px, ok
+        # in_image is False for NaN and infinite coordinates, so it also requires finite pixels
+        ok = ok & self.in_image(px)
+        return _c_contiguous(px), ok
 
     def unproject(self, pixels) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (..., 2) (x, y) -> unit rays (..., 3) float64, valid (...,) bool."""

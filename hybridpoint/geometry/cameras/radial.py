@@ -73,8 +73,9 @@ class _RadialFisheye(CameraModel):
         """Inverse of ``_r``: (theta, valid) for radius r."""
 
     def _project(self, rays):
-        theta = _theta_of(rays)
-        px = _radial_pixels(rays, self._r(theta), self.fx, self.fy, self.cx, self.cy)
+        rxy = np.hypot(rays[..., 0], rays[..., 1])
+        theta = _theta_of(rays, rxy)
+        px = _radial_pixels(rays, self._r(theta), self.fx, self.fy, self.cx, self.cy, rxy)
         return px, theta <= math.radians(self.fov_deg) / 2 + 1e-12
 
     def _unproject(self, pixels):
