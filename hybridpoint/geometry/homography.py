@@ -175,10 +175,24 @@ def compose_homography(params) -> np.ndarray:
     return HR @ Hs @ Hk @ Hh @ HT
 
 
+@functools.lru_cache(maxsize=16)
+def _ranges(cfg: HomographyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi - lo) of ``cfg.ranges()``, read-only (built once per config, not once per draw)."""
+    r = cfg.ranges()
+    lo, span = r[:, 0], r[:, 1] - r[:, 0]
+    lo.setflags(write=False)
+    span.setflags(write=False)
+    return lo, span
+
+
 def sample_params(rng: np.random.Generator, cfg: HomographyConfig) -> np.ndarray:
     """(9,) parameters, each uniform in its configured range (a in radians)."""
-    r = cfg.ranges()
-    return r[:, 0] + (r[:, 1] - r[:, 0]) * rng.random(9)
+    try:
+        lo, span = _ranges(cfg)
+    except TypeError:  # a config with unhashable (list) ranges: built for this draw
+        r = cfg.ranges()
+        lo, span = r[:, 0], r[:, 1] - r[:, 0]
+    return lo + span * rng.random(9)
 
 
 def sample_homography(rng: np.random.Generator, cfg: HomographyConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -225,11 +239,18 @@ def fisheye_to_perspective(pixels, camera: CameraModel, K, H, size) -> tuple[np.
 hybrid_homography = fisheye_to_perspective  # the paper's name for the mapping x1 -> x2
 
 
+def _inverse_KH(K, H) -> np.ndarray:
+    """M = (K H)^-1: a view pixel [x2, 1] -> its ray (up to scale)."""
+    return np.linalg.inv(np.asarray(K, dtype=np.float64) @ np.asarray(H, dtype=np.float64))
+
+
+def _unit(r: np.ndarray) -> np.ndarray:
+    return r / vector_norm(r)
+
+
 def perspective_rays(x2, K, H) -> np.ndarray:
     """Perspective pixels (..., 2) -> unit rays (..., 3) r ~ H^-1 K^-1 [x2, 1] (sign as stored)."""
-    M = np.linalg.inv(np.asarray(K, dtype=np.float64) @ np.asarray(H, dtype=np.float64))
-    r = _homogeneous(x2) @ M.T
-    return r / vector_norm(r)
+    return _unit(_homogeneous(x2) @ _inverse_KH(K, H).T)
 
 
 def perspective_to_fisheye(x2, camera: CameraModel, K, H) -> tuple[np.ndarray, np.ndarray]:
@@ -378,6 +399,14 @@ def _probe_points(size, step: int = 8, interior: int = 9) -> np.ndarray:
     return pts
 
 
+@functools.lru_cache(maxsize=16)
+def _probe_homogeneous(size) -> np.ndarray:
+    """``_homogeneous(_probe_points(size))``, read-only."""
+    pts = _homogeneous(_probe_points(size))
+    pts.setflags(write=False)
+    return pts
+
+
 def orient_homography(K, H) -> np.ndarray:
     """H with the sign for which the principal ray H^-1 K^-1 [cx, cy, 1] has z >= 0."""
     c = np.array([K[0, 2], K[1, 2], 1.0])
@@ -485,8 +514,12 @@ def view_table(camera: CameraModel, K, H, size, step: int = 1) -> np.ndarray:
     (camera.project runs on 1/16 of the points). A pixel is NaN (invalid) unless all
     4 x 4 nodes of its kernel project validly: invalid nodes are NaN and propagate.
     """
+    return _view_table(camera, _inverse_KH(K, H), size, step)
+
+
+def _view_table(camera: CameraModel, M: np.ndarray, size, step: int) -> np.ndarray:
+    """``view_table`` of M = (K H)^-1."""
     w, h = size
-    M = np.linalg.inv(np.asarray(K, dtype=np.float64) @ np.asarray(H, dtype=np.float64))
     rays = _node_grid(int(w), int(h), int(step)) @ M.T  # M [u, v, 1]; project normalises
     x1, ok = camera.project(rays)
     # project's pixels are NaN/inf only where not ok; the where is a copy when every node is valid
@@ -535,7 +568,7 @@ def sample_view_table(rng: np.random.Generator, camera: CameraModel, cfg: Homogr
     The validity check runs on exactly this table, so rendering with it never samples
     outside the valid region.
     """
-    probe = _probe_points(tuple(cfg.size))
+    probe = _probe_homogeneous(tuple(cfg.size))
     w, h = cfg.size
     cells = _cell_mask(camera, float(cfg.margin_px))
     rounded = _rounded_cell_mask(camera, float(cfg.margin_px))
@@ -546,10 +579,11 @@ def sample_view_table(rng: np.random.Generator, camera: CameraModel, cfg: Homogr
         if abs(np.linalg.det(H)) < 1e-12:
             continue
         H = orient_homography(K, H)
-        x1, ok = perspective_to_fisheye(probe, camera, K, H)
+        M = _inverse_KH(K, H)  # perspective_to_fisheye and view_table, sharing M and the probe's [x2, 1]
+        x1, ok = camera.project(_unit(probe @ M.T))
         if not (ok.all() and _cells_valid(x1, cells).all()):
             continue
-        x1 = view_table(camera, K, H, cfg.size, cfg.table_step)
+        x1 = _view_table(camera, M, cfg.size, cfg.table_step)
         # the whole table that renders the view, in one nearest-neighbour remap of the mask
         if table_valid(x1, rounded):
             return K, H, params, x1

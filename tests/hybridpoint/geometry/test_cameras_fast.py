@@ -10,6 +10,7 @@ compares against the code as it was (copied below), over many cameras, rays and 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -223,3 +224,45 @@ def test_sampled_views_of_the_datagen_camera():
     for seed in range(40):
         K, H, _, x1 = hg.sample_view_table(np.random.default_rng([7, seed]), cam, cfg)
         assert same_bits(x1, ref_view_table(cam, K, H, cfg.size, cfg.table_step)), seed
+
+
+def ref_sample_view_table(rng, camera, cfg):
+    """sample_view_table as it was: perspective_to_fisheye on the probe points, then view_table."""
+    probe = hg._probe_points(tuple(cfg.size))
+    cells = hg._cell_mask(camera, float(cfg.margin_px))
+    rounded = hg._rounded_cell_mask(camera, float(cfg.margin_px))
+    for _ in range(cfg.max_tries):
+        fov = cfg.fov_deg[0] + (cfg.fov_deg[1] - cfg.fov_deg[0]) * rng.random()
+        K = hg.perspective_K(fov, cfg.size)
+        r = cfg.ranges()
+        params = r[:, 0] + (r[:, 1] - r[:, 0]) * rng.random(9)
+        H = hg.compose_homography(params)
+        if abs(np.linalg.det(H)) < 1e-12:
+            continue
+        H = hg.orient_homography(K, H)
+        x1, ok = ref_project(camera, ref_perspective_rays(probe, K, H))
+        if not (ok.all() and hg._cells_valid(x1, cells).all()):
+            continue
+        x1 = ref_view_table(camera, K, H, cfg.size, cfg.table_step)
+        if hg.table_valid(x1, rounded):
+            return K, H, params, x1
+    return None
+
+
+@pytest.mark.parametrize("preset", ["default", "extreme"])
+def test_sample_view_table_draws_as_before(preset):
+    """The same draws, rejections and tables as the loop before issue 13.
+
+    The extreme preset rejects about a quarter of its draws here.
+    """
+    cfg = dataclasses.replace(hg.homography_preset(preset), size=(128, 112))
+    cams = [
+        fisheye_like("equidistant", 200, 185.0),
+        fisheye_like("kannala_brandt", (160, 120), 200.0),
+        fisheye_like("mei", 150, 190.0),
+    ]
+    for cam in cams:
+        for seed in range(15):
+            want = ref_sample_view_table(np.random.default_rng([seed, 1]), cam, cfg)
+            got = hg.sample_view_table(np.random.default_rng([seed, 1]), cam, cfg)
+            assert all(same_bits(a, b) for a, b in zip(got, want)), (cam.model, seed)
