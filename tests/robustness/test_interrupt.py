@@ -75,7 +75,12 @@ every atomic write and every loss.backward() of a training process."""
 import os
 import signal
 
-if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # started in the background by a script: as from a terminal
+import sys
+
+# A command started in the background by a script (CI) has SIGINT ignored: give it Python's handler, as
+# from a terminal. Not in a pool worker (spawned with "--multiprocessing-fork"): its parent ignored
+# SIGINT on purpose while starting it (hybridpoint.interrupt.pool_map), and a worker keeps that.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN and "--multiprocessing-fork" not in sys.orig_argv:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 _spec = os.environ.get("HP_HOOK", "")
 if os.environ.get("HP_RANK0_ONLY") and os.environ.get("RANK", "0") != "0":
@@ -84,7 +89,6 @@ _slow = float(os.environ.get("HP_SLOW", "0") or 0)
 if _spec or _slow:
     import contextlib
     import fnmatch
-    import sys
     import time
 
     _parts = (_spec or "::0").split(":")
