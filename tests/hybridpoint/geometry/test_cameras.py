@@ -17,6 +17,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from helpers import synthetic_cameras  # tests/helpers.py
 
 from hybridpoint.geometry.cameras import (
     FISHEYE_DEFAULTS,
@@ -43,27 +44,6 @@ from hybridpoint.io import InputError
 OCAM_TXT = "data/calib/ocamcalib/calib_results.txt"
 KITTI = ("data/calib/kitti360/image_02.yaml", "data/calib/kitti360/image_03.yaml")
 DS_JSON = ("data/calib/doublesphere/gear360_front.json", "data/calib/doublesphere/gear360_back.json")
-
-
-def synthetic_cameras() -> dict[str, CameraModel]:
-    """One camera per model, off-centre and with unequal focals so that bugs in cx/fy show."""
-    W, H = 96, 80
-    base = dict(width=W, height=H)
-    f = dict(fx=30.0, fy=32.0, cx=49.3, cy=38.1)
-    return {
-        "pinhole": Pinhole(**base, fx=60.0, fy=64.0, cx=49.3, cy=38.1),
-        "equidistant": MODELS["equidistant"](**base, **f, fov_deg=200.0),
-        "equisolid": MODELS["equisolid"](**base, **f, fov_deg=220.0),
-        "stereographic": MODELS["stereographic"](**base, fx=20.0, fy=22.0, cx=49.3, cy=38.1, fov_deg=200.0),
-        "orthographic": MODELS["orthographic"](**base, fx=40.0, fy=38.0, cx=49.3, cy=38.1, fov_deg=180.0),
-        "kannala_brandt": KannalaBrandt(**base, **f, k1=0.05, k2=-0.01, k3=0.002, k4=-0.0005, fov_deg=210.0),
-        "mei": Mei(**base, xi=1.6, k1=0.05, k2=0.2, p1=1e-3, p2=-2e-3, gamma1=60.0, gamma2=62.0, u0=49.3, v0=38.1),
-        "mei_fov": Mei(
-            **base, xi=0.8, k1=-0.05, k2=0.01, p1=0.0, p2=0.0, gamma1=30.0, gamma2=31.0, u0=49.3, v0=38.1, fov_deg=190.0
-        ),
-        "double_sphere": DoubleSphere(**base, fx=22.0, fy=23.0, cx=49.3, cy=38.1, xi=-0.15, alpha=0.58),
-        "double_sphere_fov": DoubleSphere(**base, fx=22.0, fy=23.0, cx=49.3, cy=38.1, xi=0.2, alpha=0.4, fov_deg=200.0),
-    }
 
 
 def registry_cameras() -> dict[str, CameraModel]:
