@@ -7,7 +7,11 @@ Prints fisheye images per second for
   (c) the lower bound: a bare cv2.remap of a ready atlas through ready float maps,
   (d) ours, a new orientation per image (``--rotations N``): a table per image from the
       camera's cached rays, then the remap,
-the ratios (a)/(c) (goal <= 1.5) and (d)/(c) (goal <= 3), and, apart, the atlas that a
+the ratios (a)/(c) (goal <= 1.5) and (d)/(c) (goal <= 3), (d)/(c) again with both at one
+OpenCV thread (how each worker of ``--workers N`` runs: the table is numpy on one thread
+either way, and on these 2-vCPU machines the bare remap gains about 1.9x from OpenCV's
+second thread while the table's arithmetic gains nothing from a second thread), and,
+apart, the atlas that a
 location costs once: ``convert`` builds it on every call, which is the command's cost per
 image where a location gives a single image (its ratio is printed too). Then the PNG costs of one
 location: decoding its 6 faces against encoding the fisheye image with the encoder the
@@ -115,6 +119,12 @@ def main(argv=None) -> None:
     assert np.array_equal(ours(), bare()) and np.array_equal(convert(), bare()), "converter and bare remap disagree"
     t = per_image({"a": ours, "c": bare, "d": random_orientation, "table": table_only}, repeat)
     t_a, t_c, t_d, t_table = t["a"], t["c"], t["d"], t["table"]
+    # the same two at one OpenCV thread: how each worker of --workers N runs (the table is
+    # numpy on one thread either way; the bare remap's second thread is what OpenCV adds)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    one = per_image({"c": bare, "d": random_orientation}, repeat)
+    cv2.setNumThreads(threads)
     slow = per_image({"b": naive, "conv": convert, "atlas": lambda: cm.cube_atlas(faces)}, max(3, repeat // 4))
     t_b, t_conv, t_atlas = slow["b"], slow["conv"], slow["atlas"]
 
@@ -150,6 +160,10 @@ def main(argv=None) -> None:
         f"ratio (a)/(c): {t_a / t_c:.2f} (goal <= 1.5); (d)/(c): {t_d / t_c:.2f} (goal <= 3); (b)/(a): {t_b / t_a:.1f}x"
     )
     print(
+        f"at 1 OpenCV thread (a --workers N worker): (c) {one['c'] * 1e3:.2f} ms, (d) {one['d'] * 1e3:.2f} ms, "
+        f"(d)/(c) {one['d'] / one['c']:.2f}"
+    )
+    print(
         f"PNG decode of the 6 faces (level 3 files): {t_dec * 1e3:.2f} ms; encode of the {size}x{size} fisheye image:"
     )
     base = sizes["level 3"]
@@ -162,7 +176,18 @@ def main(argv=None) -> None:
     report(
         "cubemap2fisheye-convert", t_conv / t_c, "time per image, convert() (atlas built per image) over bare cv2.remap"
     )
-    report("cubemap2fisheye-random", t_d / t_c, "time per image, new orientation per image over bare cv2.remap", "<= 3")
+    report(
+        "cubemap2fisheye-random",
+        t_d / t_c,
+        f"time per image, new orientation per image over bare cv2.remap ({threads} OpenCV threads)",
+        "<= 3",
+    )
+    report(
+        "cubemap2fisheye-random-1thread",
+        one["d"] / one["c"],
+        "the same at 1 OpenCV thread (each worker of --workers N)",
+        "<= 3",
+    )
     report(
         "cubemap2fisheye-png",
         t_enc / t_dec,
