@@ -249,10 +249,15 @@ def _prepare_output(out: Path, camera: CameraModel, cfg: CubemapConfig, root: Pa
     cam = camera.to_dict()
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
-    # a run killed before its settings file was written leaves at most an empty images/, camera.json and
-    # temporaries: started afresh (camera.json rewritten); images are only made once both files exist
+    # a run killed before its settings file was written leaves at most an empty images/, this camera's
+    # camera.json and temporaries: started afresh (images are only made once both files exist); a
+    # camera.json of another camera is not ours to overwrite
     left = {p.name for p in out.iterdir() if not interrupt.is_temp(p)} if out.is_dir() else set()
-    fresh = left <= {"images", "camera.json"} and all(interrupt.is_temp(p) for p in (out / "images").glob("*"))
+    fresh = (
+        left <= {"images", "camera.json"}
+        and all(interrupt.is_temp(p) for p in (out / "images").glob("*"))
+        and ("camera.json" not in left or read_json(out / "camera.json") == cam)
+    )
     if not fresh:
         cam_file, set_file = out / "camera.json", out / SETTINGS_FILE
         if not cam_file.is_file() or not set_file.is_file():
@@ -278,7 +283,7 @@ def _prepare_output(out: Path, camera: CameraModel, cfg: CubemapConfig, root: Pa
     for d in (out, out / "images"):
         for tmp in d.glob(".*.tmp*"):  # hybridpoint.io.atomic_path temporaries
             tmp.unlink(missing_ok=True)
-    if fresh or not (out / "camera.json").is_file():
+    if not (out / "camera.json").is_file():
         write_json_atomic(out / "camera.json", cam)
     if not (out / SETTINGS_FILE).is_file():
         write_json_atomic(out / SETTINGS_FILE, settings)
