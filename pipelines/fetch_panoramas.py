@@ -669,5 +669,23 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def cli() -> None:
+    """``main`` as a command: SIGTERM / SIGINT stop it like every command of the project
+    (``hybridpoint.interrupt``): the package being fetched is dropped (its subprocess is
+    killed, the temporary folder removed), finished scenes stay, one line says how to
+    resume (the same command: finished scenes are skipped), exit 143 / 130."""
+    from hybridpoint.interrupt import Interrupted, handling
+
+    from .steps import pipeline_command
+
+    try:
+        with handling():
+            rc = main()
+    except Interrupted as e:
+        print(e.annotate(resume=pipeline_command()).line("fetch_panoramas"), file=sys.stderr)
+        rc = e.exit_code
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    cli()
