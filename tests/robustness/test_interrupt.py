@@ -61,7 +61,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from robustness.commands import DATA, MODULES, REPO  # tests/ is on sys.path (pytest's pythonpath)
+from robustness.commands import DATA, REPO, python_argv  # tests/ is on sys.path (pytest's pythonpath)
 
 TEMP = re.compile(r"^\..+\.tmp")  # hybridpoint.io.atomic_path: .<stem>.<random>.tmp<suffix>
 RESUME = re.compile(
@@ -205,12 +205,12 @@ def _env(hook_dir: Path, hook: str = "", slow: float = 0.0, extra: dict | None =
 
 
 def argv_of(cmd: list[str]) -> list[str]:
-    """``["hybrid-datagen", ...]`` -> ``[python, -m, datagen.cli, ...]``; ``python -m ...`` as is."""
+    """``["hybrid-datagen", ...]`` -> ``[python, -m, datagen.cli, ...]`` (``python_argv``); ``python -m ...`` as is."""
     if cmd[0] in ("python", "python3"):
         return [sys.executable, *cmd[1:]]
     if cmd[0] == "torchrun":
         return [sys.executable, "-m", "torch.distributed.run", *cmd[1:]]
-    return [sys.executable, "-m", MODULES[cmd[0]], *cmd[1:]]
+    return python_argv(cmd)
 
 
 @dataclass

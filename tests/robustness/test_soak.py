@@ -38,28 +38,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-
-REPO = Path(__file__).resolve().parents[2]
-DATA = REPO / "data"
-MODULES = {"hybrid-datagen": "datagen.cli", "hybrid-eval": "hybridpoint.cli.evaluate"}
+from robustness.commands import DATA, MODULES, cli_env, python_argv  # tests/ is on sys.path (pytest's pythonpath)
 
 GROWTH = 0.15  # allowed relative growth of a peak RSS from the small run to the large one
 SLACK_KB = 6 * 1024  # plus this much (allocator and import noise)
 
 
 # -- running the commands ------------------------------------------------------------------
-
-
-def _env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
-    env["PYTHONDONTWRITEBYTECODE"] = "1"
-    env.setdefault("OMP_NUM_THREADS", "2")
-    return env
-
-
-def _argv(*argv) -> list[str]:
-    return [sys.executable, "-m", MODULES[argv[0]], *map(str, argv[1:])]
 
 
 # ``python -m MODULE ARGS`` that writes its own final VmHWM (kB) into HWM_FILE as it exits: a
@@ -80,7 +65,9 @@ runpy.run_module(sys.argv[0], run_name="__main__", alter_sys=True)
 
 
 def run_ok(*argv, cwd: Path) -> None:
-    r = subprocess.run(_argv(*argv), cwd=cwd, env=_env(), capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        python_argv([str(a) for a in argv]), cwd=cwd, env=cli_env(), capture_output=True, text=True, timeout=600
+    )
     assert r.returncode == 0, f"{' '.join(map(str, argv))} failed:\n{r.stderr[-3000:]}"
 
 
@@ -152,7 +139,7 @@ def run_measured(*argv, cwd: Path, period: float = 0.02) -> Peak:
     peak = Peak(argv=list(argv))
     with tempfile.TemporaryDirectory() as tmp, open(Path(tmp) / "stderr", "w+b") as err:
         hwm_file = Path(tmp) / "hwm"
-        env = dict(_env(), HWM_FILE=str(hwm_file))
+        env = dict(cli_env(), HWM_FILE=str(hwm_file))
         t0 = time.monotonic()
         cmd = [sys.executable, "-c", MEASURED, MODULES[argv[0]], *map(str, argv[1:])]
         p = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=err)
@@ -295,7 +282,7 @@ def reader_soak(set_dir: Path, seconds: float, max_open: int | None = None) -> d
     limit = ds.shards.max_open
     verifier = subprocess.Popen(
         [sys.executable, "-c", VERIFY_LOOP, str(set_dir), str(seconds)],
-        env=_env(),
+        env=cli_env(),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
