@@ -280,9 +280,8 @@ def _prepare_output(out: Path, camera: CameraModel, cfg: CubemapConfig, root: Pa
                 "use an empty output folder"
             )
     (out / "images").mkdir(parents=True, exist_ok=True)
-    for d in (out, out / "images"):
-        for tmp in d.glob(".*.tmp*"):  # hybridpoint.io.atomic_path temporaries
-            tmp.unlink(missing_ok=True)
+    for d in (out, out / "images"):  # what an interrupted run left
+        interrupt.remove_temps(d)
     if not (out / "camera.json").is_file():
         write_json_atomic(out / "camera.json", cam)
     if not (out / SETTINGS_FILE).is_file():

@@ -507,8 +507,8 @@ def _write_folder(
 ) -> int:
     """Images + manifest.jsonl (+ camera.json) of one output folder; number of hard links."""
     (folder / "images").mkdir(parents=True, exist_ok=True)
-    for tmp in [*folder.glob(".*.tmp*"), *(folder / "images").glob(".*.tmp*")]:  # left by an interrupted run
-        tmp.unlink(missing_ok=True)
+    for d in (folder, folder / "images"):  # what an interrupted run left
+        remove_temps(d)
     linked = 0
     lines = []
     for loc, cam in items:
