@@ -65,6 +65,7 @@ import cv2
 import numpy as np
 
 from datagen.faces import FACE_AXES, FACES  # (forward, right, down) of each canonical face
+from hybridpoint.io import write_text_atomic  # a temporary name, renamed when complete
 
 #: Canonical face <- three.js / OpenGL file (see the module docstring), no flips.
 GL_TO_CANONICAL = {"F": "posz", "R": "posx", "B": "negz", "L": "negx", "U": "posy", "D": "negy"}
@@ -465,12 +466,6 @@ def write_png(path: Path, img: np.ndarray) -> str:
         raise RuntimeError(f"cannot encode {path}")
     path.write_bytes(buf.tobytes())
     return sha256_bytes(buf.tobytes())
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
 
 
 def write_json(path: Path, obj) -> None:
