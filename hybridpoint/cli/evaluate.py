@@ -26,7 +26,7 @@ def _floats(text: str | None, name: str):
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.argument("set_dir", metavar="SET", type=click.Path(file_okay=False))
+@click.argument("set_dirs", metavar="SET...", nargs=-1, required=True, type=click.Path(file_okay=False))
 @click.option(
     "--methods",
     default=None,
@@ -85,13 +85,37 @@ def _floats(text: str | None, name: str):
     help="Images per forward pass of learned methods.",
 )
 @click.option(
+    "--calibrate",
+    is_flag=True,
+    help="Calibrate (validation sets): choose every method's fisheye scale and threshold by one rule over "
+    "--scales; writes OUT/calibration.json (eval/protocol.py).",
+)
+@click.option(
+    "--calibration",
+    "calibration",
+    default=None,
+    type=click.Path(dir_okay=False),
+    help="Evaluate (test sets) every method at its point in this calibration.json and at fixed keypoint counts, "
+    "with rotation accuracy and bootstrap intervals; writes OUT/summary.json, results.json, report.md.",
+)
+@click.option("--scales", default=None, help="Fisheye scales the calibration tries [1,1.5,2,2.5].")
+@click.option("--rect-scales", default=None, help="Scales of the rectified views (METHOD@rect) [1,1.5,2].")
+@click.option(
+    "--extra",
+    default=None,
+    help="With --calibration: more points, VARIANT:THRESHOLD comma list (e.g. ours@2:0.15, an old rule).",
+)
+@click.option("--seed", type=int, default=None, help="Seed of the RANSAC and bootstrap draws [0].")
+@click.option(
     "--threads",
     type=int,
     default=0,
     show_default=True,
     help="Torch CPU threads for learned methods; 0 = auto (idle CPUs by load average, or OMP_NUM_THREADS).",
 )
-def evaluate_cmd(set_dir, out_dir, config_file, threads, **_):
+def evaluate_cmd(
+    set_dirs, out_dir, config_file, threads, calibrate, calibration, scales, rect_scales, extra, seed, **_
+):
     """Evaluate keypoints and descriptors of several methods on the fisheye/perspective
     pairs of a hybrid shard set (repeatability, matching score, precision, matches).
 
@@ -103,12 +127,27 @@ def evaluate_cmd(set_dir, out_dir, config_file, threads, **_):
       hybrid-eval runs/hybrid-test --methods ours,sift,orb,akaze,brisk --checkpoint runs/demo/finetune/checkpoint.pt \\
           --out runs/eval
       hybrid-eval runs/pairs --methods ours=runs/a.pt,superpoint-persp=runs/sp.pt,sift --out runs/eval-real
+
+    The calibrated protocol (validation locations, then test locations once):
+
+    \b
+      hybrid-eval runs/val-* --calibrate --methods ours,start,sift,disk,sift@rect --out runs/cal
+      hybrid-eval runs/test-* --calibration runs/cal/calibration.json --methods ours,start,sift,disk,sift@rect \\
+          --out runs/test
     """
+    from ..eval.methods import OPENCV_METHODS, configure_torch_threads
+    from ..io import InputError
+
+    if calibrate or calibration:
+        _protocol(set_dirs, out_dir, calibrate, calibration, scales, rect_scales, extra, seed, threads, **_)
+        return
+    if len(set_dirs) != 1:
+        raise InputError("SET: give one set (several sets are pooled only by --calibrate / --calibration)")
+    set_dir = set_dirs[0]
     from ..config import resolve
     from ..eval.evaluate import EvalConfig, evaluate_set
 
     cfg = resolve(EvalConfig(), config_file, given_flags(methods="methods"))
-    from ..eval.methods import OPENCV_METHODS, configure_torch_threads
 
     if any(
         t.strip() and t.strip() not in OPENCV_METHODS for t in cfg.methods.split(",")
@@ -116,6 +155,45 @@ def evaluate_cmd(set_dir, out_dir, config_file, threads, **_):
         configure_torch_threads(threads)
     path = evaluate_set(set_dir, out_dir, cfg)
     click.echo(f"wrote {path} and {path.parent / 'report.md'}")
+
+
+def _protocol(set_dirs, out_dir, calibrate, calibration, scales, rect_scales, extra, seed, threads, **opts):
+    """``--calibrate`` / ``--calibration``: eval/protocol.py, configured by its ProtocolConfig and the flags."""
+    import dataclasses
+
+    from ..eval import protocol
+    from ..eval.methods import configure_torch_threads
+    from ..io import InputError
+
+    if calibrate and calibration:
+        raise InputError("--calibrate and --calibration: give one (calibrate on validation, then evaluate on test)")
+    cfg = protocol.ProtocolConfig()
+    changes = {}
+    for key, text in (("scales", scales), ("rect_scales", rect_scales)):
+        if text is not None:
+            changes[key] = _floats(text, f"--{key.replace('_', '-')}")
+    if opts.get("eps") is not None:
+        changes["eps"] = _floats(opts["eps"], "--eps")
+    for key in ("methods", "checkpoint"):
+        if opts.get(key) is not None:
+            changes[key] = opts[key]
+    if opts.get("limit") is not None:
+        changes["limit"] = int(opts["limit"])
+    if extra is not None:
+        changes["extra"] = extra
+    if seed is not None:
+        changes["seed"] = int(seed)
+    cfg = dataclasses.replace(cfg, **changes)
+    if opts.get("device") is not None:
+        cfg.method.device = opts["device"]
+    configure_torch_threads(threads)
+    if calibrate:
+        path = protocol.calibrate(set_dirs, out_dir, cfg)
+    else:
+        path = protocol.evaluate(set_dirs, out_dir, calibration, cfg)
+        click.echo(f"wrote {path}, {path.parent / 'results.json'} and {path.parent / 'report.md'}")
+        return
+    click.echo(f"wrote {path}")
 
 
 def main(argv=None):

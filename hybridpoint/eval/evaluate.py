@@ -105,16 +105,18 @@ class FeatureCache:
     def path(self, c: int) -> Path:
         return self.dir / f"chunk-{c:05d}.npz"
 
-    def get(self, c: int, images: list[np.ndarray], fisheye: list[bool] | None = None) -> list[Features]:
-        """Features of ``images`` (in chunk order; ``fisheye`` flags the fisheye images),
-        from the file or extracted and saved."""
+    def get(
+        self, c: int, images: list[np.ndarray], fisheye: list[bool] | None = None, cameras: list | None = None
+    ) -> list[Features]:
+        """Features of ``images`` (in chunk order; ``fisheye`` flags the fisheye images,
+        ``cameras`` holds their camera models), from the file or extracted and saved."""
         p = self.path(c)
         if p.is_file():
             with np.load(p) as z:
                 counts = z["counts"]
                 if len(counts) == len(images):
                     return _split(z["keypoints"], z["scores"], z["descriptors"], counts)
-        feats = self._extract(images, fisheye or [False] * len(images))
+        feats = self._extract(images, fisheye or [False] * len(images), cameras or [None] * len(images))
         with atomic_path(p) as tmp, open(tmp, "wb") as fh:  # straight to the file: no copies of a chunk in memory
             np.savez(
                 fh,
@@ -125,14 +127,28 @@ class FeatureCache:
             )
         return feats
 
-    def _extract(self, images: list[np.ndarray], fisheye: list[bool]) -> list[Features]:
+    def _extract(self, images: list[np.ndarray], fisheye: list[bool], cameras: list) -> list[Features]:
         # group images by kind and shape so a network sees full batches (fisheye and views differ in size)
         order = sorted(range(len(images)), key=lambda i: (fisheye[i], images[i].shape, i))
-        got = self.method.extract_batch([images[i] for i in order], [fisheye[i] for i in order])
+        got = self.method.extract_batch(
+            [images[i] for i in order], [fisheye[i] for i in order], [cameras[i] for i in order]
+        )
         out: list[Features | None] = [None] * len(images)
         for i, f in zip(order, got):
             out[i] = f
         return out  # type: ignore[return-value]
+
+
+def chunk_images(samples: list[dict], camera_from_json) -> tuple[list, list, list]:
+    """The images of a chunk in cache order (per sample: the fisheye image, then its views),
+    their fisheye flags and cameras (the fisheye camera model, None for a view)."""
+    images, fisheye, cameras = [], [], []
+    for s in samples:
+        n = len(s["perspective/image"])
+        images += [_gray(s["fisheye/image"]), *(_gray(v) for v in s["perspective/image"])]
+        fisheye += [True] + [False] * n
+        cameras += [camera_from_json(s["fisheye/camera"])] + [None] * n
+    return images, fisheye, cameras
 
 
 def _split(kp, sc, de, counts) -> list[Features]:
@@ -190,13 +206,9 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
     bar = tqdm(total=n * len(methods), desc="evaluate", unit="sample", disable=None)
     for c, start in enumerate(range(0, n, cfg.chunk)):
         samples = [ss.sample(i) for i in range(start, min(start + cfg.chunk, n))]
-        images, fisheye = [], []
-        for s in samples:
-            images.append(_gray(s["fisheye/image"]))
-            images.extend(_gray(v) for v in s["perspective/image"])
-            fisheye.extend([True] + [False] * len(s["perspective/image"]))
+        images, fisheye, cameras = chunk_images(samples, camera_from_json)
         for m, cache in zip(methods, caches):
-            feats = cache.get(c, images, fisheye)
+            feats = cache.get(c, images, fisheye, cameras)
             pos = 0
             for s in samples:
                 f1 = feats[pos]

@@ -1,0 +1,145 @@
+"""Markdown from a ``summary.json`` of the calibrated protocol (eval/protocol.py): the headline
+with its intervals, every method at its calibrated point and at fixed keypoint counts, and the
+per-location, per-set and per-view-angle tables. Pure: the same summary gives the same text."""
+
+from __future__ import annotations
+
+import math
+
+POINT_TITLES = {
+    "cal": "at its calibrated point (scale and threshold chosen on validation locations; top 1000/300)",
+    "k1000": "at a fixed count: the top 1000 fisheye / 300 perspective keypoints, no threshold",
+    "k500": "at a fixed count: the top 500 fisheye / 150 perspective keypoints, no threshold",
+}
+
+
+def _f(v, nd: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v:.{nd}f}"
+
+
+def _ci(iv: dict, key: str = "diff", nd: int = 3) -> str:
+    lo, hi = iv[f"{key}_ci95"]
+    return f"{_f(iv[key], nd)} [{_f(lo, nd)}, {_f(hi, nd)}]"
+
+
+def _method_cell(summary: dict, m: str, point: str) -> str:
+    cal = summary.get("calibration", {}).get("chosen", {}).get(m)
+    a = summary["all"][m][point]
+    if cal and point == "cal":
+        th = "none" if cal["threshold"] is None else f"{cal['threshold']:g}"
+        return f"{m} | {a['variant']} | {th}"
+    if point == "cal":  # an extra point: VARIANT tT
+        return f"{m} | {a['variant']} | {m.rsplit(' t', 1)[-1] if ' t' in m else '-'}"
+    return f"{m} | {a['variant']} | none"
+
+
+def point_table(summary: dict, point: str) -> list[str]:
+    head = (
+        "| method | variant | threshold | MMS@3 | MMS@5 | Rep@3 | Precision@3 | matches | correct@3 | kept N1/N2 "
+        "| rot. median (deg) | AUC@0.25 | AUC@0.5 | AUC@1 |"
+    )
+    lines = [head, "|" + " --- |" * 14]
+    for m in summary["methods"]:
+        a = summary["all"].get(m, {}).get(point)
+        if a is None:
+            continue
+        cells = [
+            _f(a.get("mms@3")),
+            _f(a.get("mms@5")),
+            _f(a.get("rep@3")),
+            _f(a.get("precision@3")),
+            _f(a.get("matches"), 1),
+            _f(a.get("correct@3"), 1),
+            f"{_f(a.get('n1'), 0)}/{_f(a.get('n2'), 0)}",
+            _f(a.get("rot_median_deg"), 3),
+            _f(a.get("rot_auc@0.25")),
+            _f(a.get("rot_auc@0.5")),
+            _f(a.get("rot_auc@1")),
+        ]
+        lines.append(f"| {_method_cell(summary, m, point)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def breakdown_table(summary: dict, key: str) -> list[str]:
+    """MMS@3 (correct@3 per pair) at the calibrated point, one column per location / set / group."""
+    groups = summary.get(f"by_{key}", {})
+    names = list(groups)
+    if not names:
+        return []
+    counts = {n: max((a["pairs"] for a in groups[n].values()), default=0) for n in names}
+    lines = [
+        f"| MMS@3 (correct) | " + " | ".join(f"{n} ({counts[n]})" for n in names) + " |",
+        "|" + " --- |" * (len(names) + 1),
+    ]
+    for m in summary["methods"]:
+        if not any(m in groups[n] for n in names):
+            continue
+        cells = [
+            f"{_f(groups[n][m]['mms@3'])} ({_f(groups[n][m]['correct@3'], 1)})" if m in groups[n] else "-" for n in names
+        ]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def headline(summary: dict) -> list[str]:
+    h = summary.get("headline")
+    if not h:
+        return ["No headline: the run has no `ours` or no peer."]
+    iv = h["intervals"]
+    loc, img = iv["mms@3"]["location"], iv["mms@3"]["image"]
+    lines = [
+        f"**{h['ours']}: MMS@3 {_f(h['ours_mms@3'])} against the best calibrated peer, {h['best_peer']}, "
+        f"{_f(h['best_peer_mms@3'])}: ratio {_ci(loc, 'ratio')} (95% bootstrap over {loc['units']} test "
+        f"locations; over {img['units']} fisheye images: [{_f(img['ratio_ci95'][0])}, {_f(img['ratio_ci95'][1])}]).**",
+        "",
+        "| ours minus best peer | difference [95% interval, locations] | [95% interval, fisheye images] |",
+        "| --- | --- | --- |",
+    ]
+    for name, per in iv.items():
+        lines.append(
+            f"| {name} | {_ci(per['location'], nd=3)} | [{_f(per['image']['diff_ci95'][0])}, "
+            f"{_f(per['image']['diff_ci95'][1])}] |"
+        )
+    lo = loc["ratio_ci95"][0]
+    verdict = (
+        "The lower end of the interval is above 1: ours is ahead on these locations."
+        if lo is not None and lo > 1.0
+        else "The interval includes 1 (or lies below it): the difference is inside the noise, not a result."
+    )
+    return [*lines, "", verdict]
+
+
+def render_summary(summary: dict, title: str = "Evaluation: the calibrated protocol") -> str:
+    cal = summary.get("calibration", {})
+    L = [f"# {title}", ""]
+    L += [
+        f"{summary['pairs']} fisheye/perspective pairs from {summary['images']} fisheye images of "
+        f"{len(summary['locations'])} test locations ({', '.join(summary['locations'])}). Every method's fisheye "
+        f"scale and detection threshold were chosen on {cal.get('pairs', '?')} validation pairs of other locations "
+        f"({', '.join(cal.get('locations') or [])}) by one rule: {cal.get('rule', '?')}. Matching: mutual nearest "
+        "neighbours; a match is correct within eps perspective pixels (docs/evaluation.md). Rotation: 2-point RANSAC "
+        "on bearings from the matches and both calibrations, refit on the inliers; AUC of the rotation error up to "
+        "0.25, 0.5 and 1 degree (a failed estimate counts as an error above every threshold).",
+        "",
+        "## Headline",
+        "",
+        *headline(summary),
+    ]
+    for point in summary["points"]:
+        L += ["", f"## Every method {POINT_TITLES.get(point, point)}", "", *point_table(summary, point)]
+    for key, title in (("location", "Per test location"), ("set", "Per set (fisheye camera)"), ("group", "Per view angle")):
+        t = breakdown_table(summary, key)
+        if t:
+            L += ["", f"## {title} (calibrated point)", "", *t]
+    if summary.get("seeds"):
+        L += ["", "## Training seeds (calibrated point: mean and sample std)", ""]
+        L += ["| recipe | seeds | MMS@3 | correct@3 | AUC@0.5 |", "| --- | --- | --- | --- | --- |"]
+        for name, g in summary["seeds"].items():
+            cells = [f"{_f(g[k]['mean'])} +- {_f(g[k]['std'])}" for k in ("mms@3", "correct@3", "rot_auc@0.5")]
+            L.append(f"| {name} | {len(g['members'])} | " + " | ".join(cells) + " |")
+    if summary.get("checkpoints"):
+        L += ["", "## Checkpoints", ""]
+        L += [f"- `{p}`: sha256 `{h}`" for p, h in summary["checkpoints"].items()]
+    return "\n".join(L) + "\n"
