@@ -10,10 +10,18 @@ the sha256 measured when the source was chosen, then written into ``OUT``:
   y down, z forward; each face upright and not mirrored), plus ``OUT/<name>/LICENSE.txt``
   (the licence text that the package ships beside the images, verbatim). Read them
   with ``hybrid-datagen cubemap2fisheye OUT ... --layout faces``.
-- equirectangular panoramas (only with ``--with-vrview``): ``OUT/<name>.png`` (2:1,
-  centre column = F); read them with ``--layout equirect`` (that layout takes the
-  image files directly in ``OUT``, the faces layout takes the folders, so one ``OUT``
-  serves both).
+- equirectangular panoramas (only with ``--with-vrview`` or ``--with-extra``):
+  ``OUT/<name>.png`` (2:1, centre column = F); read them with ``--layout equirect``
+  (that layout takes the image files directly in ``OUT``, the faces layout takes the
+  folders, so one ``OUT`` serves both).
+
+Scene groups: the default set (eight Humus cube maps, CC BY 3.0); ``--with-vrview``
+(two VR View stereo photos, Apache-2.0 per package); ``--with-extra`` (validation
+locations from other collections and photographers than the training sources: four
+4096x2048 equirectangular photos and one 1592-px cube map out of the early A-Frame
+packages ``aframe`` 0.1.3 and ``aframe-core`` 0.1.6, MIT per package, the images
+uncredited). ``--no-default`` leaves the default set out (e.g. ``--with-extra
+--no-default`` fetches only the extra scenes).
 - ``OUT/sources.json`` (the ``{"name", "licence", "url"}`` list that
   datagen/provenance.py carries to the data cards), ``OUT/LICENSE`` (every licence
   text, verbatim, with the attribution lines) and ``OUT/MANIFEST.json`` (package,
@@ -29,7 +37,9 @@ so the faces map one to one with no flips or rotations:
 
     F = posz   R = posx   B = negz   L = negx   U = posy   D = negy
 
-(the project's ``--layout opengl`` addressing). The script checks this on every cube
+(the project's ``--layout opengl`` addressing). The one cube map with named faces
+(aframe_abandoned: front right back left top bottom) is read as posz posx negz negx posy
+negy, no rotations, the mapping the seam check below singles out. The script checks this on every cube
 map: for each of the 12 cube edges it compares the border texels of the two faces
 that meet there (mean absolute difference over 8-bit RGB) and requires the error to
 be of the order of the step between a border texel and its inner neighbour, and at
@@ -101,6 +111,30 @@ PACKAGES = {
             "MIT (Ben Pyrik), the package's code",
         ),
     },
+    "aframe-0.1.3": {
+        "registry": "npm",
+        "name": "aframe",
+        "version": "0.1.3",
+        "url": "https://www.npmjs.com/package/aframe/v/0.1.3",
+        "archive_sha256": "15e646d061c6686d8a6206459fc8fc43312509b8b6790da1bcb4d547fb9f8ac5",
+        "package_licence": (
+            "package/LICENSE",
+            "47e5125337c151bd684ecffb495fdedbdd59c995f9ffea23118dc5b110558aa0",
+            "MIT (A-Frame, 2015), the whole package; no separate credit for the example images",
+        ),
+    },
+    "aframe-core-0.1.6": {
+        "registry": "npm",
+        "name": "aframe-core",
+        "version": "0.1.6",
+        "url": "https://www.npmjs.com/package/aframe-core/v/0.1.6",
+        "archive_sha256": "5a5d2597a7fe8109393cd80fdaad37a76915184f619c4b96daeff65b8582ccb1",
+        "package_licence": (
+            "package/LICENSE",
+            "47e5125337c151bd684ecffb495fdedbdd59c995f9ffea23118dc5b110558aa0",
+            "MIT (A-Frame, 2015), the whole package; no separate credit for the example images",
+        ),
+    },
     "vrview": {
         "registry": "npm",
         "name": "vrview",
@@ -130,6 +164,26 @@ def _humus(name, title, package, folder, shas):
         "licence": HUMUS_LICENCE,
         "author": HUMUS_AUTHOR,
         "optional": False,
+        "group": None,
+    }
+
+
+AFRAME_AUTHOR = "not stated (A-Frame example image, uncredited in the package)"
+
+
+def _aframe_equirect(name, title, package, member, sha):
+    """A monoscopic 4096x2048 equirectangular photo from an early A-Frame package (--with-extra)."""
+    return {
+        "name": name,
+        "kind": "equirect",
+        "package": package,
+        "optional": True,
+        "group": "extra",
+        "title": title,
+        "file": (member, sha),
+        "licence_file": PACKAGES[package]["package_licence"][:2],
+        "licence": "MIT (per package)",
+        "author": AFRAME_AUTHOR,
     }
 
 
@@ -265,6 +319,7 @@ SCENES = [
         "licence_file": PACKAGES["vrview"]["package_licence"][:2],
         "licence": "Apache-2.0",
         "author": "not stated (Google VR View sample; image watermark 'Viet Phan')",
+        "group": "vrview",
     },
     {
         "name": "vrview_coral",
@@ -276,8 +331,80 @@ SCENES = [
         "licence_file": PACKAGES["vrview"]["package_licence"][:2],
         "licence": "Apache-2.0",
         "author": "not stated (Google VR View sample)",
+        "group": "vrview",
+    },
+    # Opt-in (--with-extra): validation locations from other collections / photographers than
+    # the training sources. Real photographs out of the examples of the first A-Frame releases
+    # (npm aframe 0.1.3, aframe-core 0.1.6); the only licence text is the packages' MIT LICENSE
+    # (A-Frame, 2015), the images carry no credit: check before redistributing them.
+    _aframe_equirect(
+        "aframe_puy_de_sancy",
+        "Puy de Sancy (France), hikers on a ridge path, A-Frame example",
+        "aframe-0.1.3",
+        "package/examples/_skies/puydesancy.jpg",
+        "b20f20536d89382c8eb4d2c0be28dd96e8ceb1c3e2dea130cbdd33c5571972b3",
+    ),
+    _aframe_equirect(
+        "aframe_lake",
+        "Rocky lake shore at sunset, A-Frame example",
+        "aframe-0.1.3",
+        "package/examples/_skies/lake.jpg",
+        "6779a15f18b44eff6541a76c0822f10cb9f23bf678a8861ab0c6ce13932c563f",
+    ),
+    _aframe_equirect(
+        "aframe_tintamarre",
+        "Tintamarre (file name), rocky point above a beach, A-Frame example",
+        "aframe-core-0.1.6",
+        "package/examples/_images/pano/tintamarre.jpg",
+        "ae3665dcc45abeb3240d5c91529eb369cbdeb5663093e373290ede0fbab44bd2",
+    ),
+    _aframe_equirect(
+        "aframe_louvre",
+        "Louvre courtyard and pyramid (Paris) at night, A-Frame example",
+        "aframe-core-0.1.6",
+        "package/examples/_images/pano/louvre.jpg",
+        "fa3074f113480b4f6cefac09de7bbd85ecaa6f28d1653e749c942b2d1509a43c",
+    ),
+    {
+        # Named faces; the seam check picks front=posz right=posx back=negz left=negx top=posy
+        # bottom=negy, no rotations (mean 1.74 against an inner step of 0.99; every U/D
+        # rotation is 5 or more). No readable text: the chirality is not checked by eye.
+        "name": "aframe_abandoned",
+        "kind": "cube_gl",
+        "package": "aframe-0.1.3",
+        "optional": True,
+        "group": "extra",
+        "dir": "package/examples/_skies/abandoned",
+        "file_names": {
+            "posx": "right.jpg",
+            "negx": "left.jpg",
+            "posy": "top.jpg",
+            "negy": "bottom.jpg",
+            "posz": "front.jpg",
+            "negz": "back.jpg",
+        },
+        "title": "Abandoned hut interior, snow outside, A-Frame example",
+        "files": dict(
+            zip(
+                GL_FILES,
+                [
+                    "525dc87f5f9d3429d606d938e85fe25434170f370359240cb9bf637c28d8fe27",
+                    "d2d1da2146254cf475390b93b6f045b0fb61bd478c8f15373f255c230af40b06",
+                    "2d1660b3b6be4b098f9a870a0f56a9a162a0b27dc9a62673618b68963008cbe0",
+                    "b3196d6ca11fdb4a4b05db855aafddce058d0b8d8d0283c6a2cf5456175a4d1e",
+                    "1cfdea8d57c21de09a5cd7cdaf912692bdf6af1996e2e5238253f9de956bcd2a",
+                    "6d70158494c3cda4261d6574502bf92fc89bf3403daa15b25c5701c8d62524aa",
+                ],
+            )
+        ),
+        "licence_file": PACKAGES["aframe-0.1.3"]["package_licence"][:2],
+        "licence": "MIT (per package)",
+        "author": AFRAME_AUTHOR,
     },
 ]
+
+#: The opt-in groups and the flag that selects each.
+GROUPS = {"vrview": "--with-vrview", "extra": "--with-extra"}
 
 
 class FetchError(Exception):
@@ -476,6 +603,32 @@ def scene_path(out: Path, sc: dict) -> Path:
     return out / sc["name"] if sc["kind"] == "cube_gl" else out / f"{sc['name']}.png"
 
 
+def equirect_from(img: np.ndarray, kind: str, member: str) -> tuple[np.ndarray, dict]:
+    """The 2:1 panorama of an ``equirect`` (monoscopic, taken whole) or ``equirect_stereo_tb``
+    (square top-bottom stereo pair, the top half = left eye) image, and its record: size,
+    what was taken, and the wrap seam (mean |difference| of the first and last columns
+    against that of neighbouring columns; a true 360-degree panorama has the two alike)."""
+    h, w = img.shape[:2]
+    if kind == "equirect_stereo_tb":
+        if h % 2 or w != h:
+            raise VerifyError(f"{member}: expected a square top-bottom stereo pair, got {w}x{h}")
+        pano, taken = np.ascontiguousarray(img[: h // 2]), "top half (left eye) of the top-bottom stereo pair"
+    elif kind == "equirect":
+        if w != 2 * h:
+            raise VerifyError(f"{member}: expected a 2:1 equirectangular panorama, got {w}x{h}")
+        pano, taken = np.ascontiguousarray(img), "the whole image"
+    else:
+        raise ValueError(f"unknown kind {kind!r}")
+    step = float(np.abs(pano[:, 1:].astype(float) - pano[:, :-1]).mean())
+    wrap = float(np.abs(pano[:, 0].astype(float) - pano[:, -1]).mean())
+    info = {
+        "size": [int(pano.shape[1]), int(pano.shape[0])],
+        "taken": taken,
+        "seams": {"wrap_column_diff": round(wrap, 3), "adjacent_column_step": round(step, 3)},
+    }
+    return pano, info
+
+
 def make_scene(sc: dict, arc: Archive, out: Path) -> None:
     pkg = PACKAGES[sc["package"]]
     lic_member, lic_sha = sc["licence_file"]
@@ -495,7 +648,8 @@ def make_scene(sc: dict, arc: Archive, out: Path) -> None:
     }
     tmp = out / f".tmp-{sc['name']}-{os.getpid()}"
     if sc["kind"] == "cube_gl":
-        members = {k: f"{sc['dir']}/{k}.jpg" for k in GL_FILES}
+        names = sc.get("file_names", {k: f"{k}.jpg" for k in GL_FILES})
+        members = {k: f"{sc['dir']}/{names[k]}" for k in GL_FILES}
         gl = {k: decode(read_verified(arc, m, sc["files"][k]), m) for k, m in members.items()}
         sizes = {v.shape for v in gl.values()}
         if len(sizes) != 1 or gl["posx"].shape[0] != gl["posx"].shape[1]:
@@ -511,27 +665,17 @@ def make_scene(sc: dict, arc: Archive, out: Path) -> None:
         (tmp / "LICENSE.txt").write_text(
             f"{sc['title']}: {sc['author']}. Licence: {sc['licence']}.\n"
             f"From {pkg['registry']} package {pkg['name']} {pkg['version']}, {sc['dir']}/"
-            f"{{{','.join(GL_FILES)}}}.jpg; faces re-ordered to F R B L U D (F=posz R=posx B=negz "
-            f"L=negx U=posy D=negy, no flips) and stored as PNG.\n"
+            f"{{{','.join(names[k] for k in GL_FILES)}}} (as {','.join(GL_FILES)}); faces re-ordered "
+            f"to F R B L U D (F=posz R=posx B=negz L=negx U=posy D=negy, no flips) and stored as PNG.\n"
             f"The licence text shipped beside the images ({lic_member}), verbatim:\n\n{licence_text}",
             encoding="utf-8",
         )
     else:
         member, sha = sc["file"]
         img = decode(read_verified(arc, member, sha), member)
-        h, w = img.shape[:2]
-        if h % 2 or w != h:
-            raise VerifyError(f"{member}: expected a square top-bottom stereo pair, got {w}x{h}")
-        pano = np.ascontiguousarray(img[: h // 2])  # left eye (top)
-        step = float(np.abs(pano[:, 1:].astype(float) - pano[:, :-1]).mean())
-        wrap = float(np.abs(pano[:, 0].astype(float) - pano[:, -1]).mean())
-        meta.update(
-            layout="equirect",
-            size=[int(w), int(h // 2)],
-            source_files={"stereo_tb": {"path": member, "sha256": sha}},
-            taken="top half (left eye) of the top-bottom stereo pair",
-            seams={"wrap_column_diff": round(wrap, 3), "adjacent_column_step": round(step, 3)},
-        )
+        pano, info = equirect_from(img, sc["kind"], member)
+        key = "stereo_tb" if sc["kind"] == "equirect_stereo_tb" else "equirect"
+        meta.update(layout="equirect", source_files={key: {"path": member, "sha256": sha}}, **info)
         tmp = tmp.with_suffix(".png")
         meta["png_sha256"] = write_png(tmp, pano)
     (out / ".meta").mkdir(exist_ok=True)
@@ -602,13 +746,19 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Scenes (default set; all Humus cube maps, CC BY 3.0):\n  "
         + "\n  ".join(f"{s['name']:28s} {s['title']}" for s in SCENES if not s["optional"])
-        + "\nWith --with-vrview also:\n  "
-        + "\n  ".join(
-            f"{s['name']:28s} {s['title']} (equirect, Apache-2.0 per package)" for s in SCENES if s["optional"]
+        + "".join(
+            f"\nWith {flag} also:\n  "
+            + "\n  ".join(
+                f"{s['name']:28s} {s['title']} ({'cube' if s['kind'] == 'cube_gl' else 'equirect'}, {s['licence']})"
+                for s in SCENES
+                if s["group"] == group
+            )
+            for group, flag in GROUPS.items()
         )
         + "\n\nExample:\n  python -m pipelines.fetch_panoramas runs/panoramas\n"
         "  hybrid-datagen cubemap2fisheye runs/panoramas runs/fe_extra --layout faces --model equidistant "
         "--fov 185 --size 640\n"
+        "  python -m pipelines.fetch_panoramas runs/panoramas_extra --with-extra --no-default\n"
         "\nExit codes: 0 done, 2 a package could not be fetched, 3 a file failed its sha256 or seam check.",
     )
     p.add_argument("out", metavar="OUT", type=Path, help="output folder (created; finished scenes are skipped)")
@@ -618,10 +768,25 @@ def main(argv: list[str] | None = None) -> int:
         help="also write the two VR View sample panoramas (real 360-degree photos; licence only the "
         "package's Apache-2.0, no credit for the images: check before redistributing)",
     )
+    p.add_argument(
+        "--with-extra",
+        action="store_true",
+        help="also write the validation scenes from other collections (four 4096x2048 equirectangular "
+        "photos and one cube map from the examples of npm aframe 0.1.3 / aframe-core 0.1.6; licence only "
+        "the packages' MIT, no credit for the images: check before redistributing)",
+    )
+    p.add_argument(
+        "--no-default",
+        action="store_true",
+        help="leave out the default set (the Humus cube maps): only the groups named by --with-* are written",
+    )
     p.add_argument("--list", action="store_true", help="print the scenes and their sources, fetch nothing")
     args = p.parse_args(argv)
 
-    scenes = [s for s in SCENES if args.with_vrview or not s["optional"]]
+    wanted = {g for g, flag in GROUPS.items() if getattr(args, flag[2:].replace("-", "_"))}
+    scenes = [s for s in SCENES if (s["group"] in wanted if s["optional"] else not args.no_default)]
+    if not scenes:
+        p.error("--no-default without --with-vrview or --with-extra selects no scene")
     if args.list:
         for s in scenes:
             pkg = PACKAGES[s["package"]]

@@ -4,10 +4,12 @@ stop (SIGTERM) while a package is being fetched (a stand-in ``npm`` that never f
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
 import sys
+import tarfile
 import time
 
 import cv2
@@ -83,3 +85,92 @@ def test_sigterm_while_fetching_stops_cleanly(tmp_path):
         os.kill(npm_pid, 0)
     assert list(tmp.iterdir()) == []
     assert not [q for q in out.rglob("*") if q.is_file()], "a file was written for a scene that was not fetched"
+
+
+def test_equirect_writer_takes_a_mono_panorama_whole_and_refuses_other_shapes():
+    """The ``equirect`` kind keeps a 2:1 image as it is (no crop, no flip) and records its
+    size and wrap seam; the stereo kind still takes the top half of a square pair."""
+    h = 16
+    x = np.linspace(0, 2 * np.pi, 2 * h, endpoint=False)
+    row = (127 + 100 * np.sin(x)).astype(np.uint8)  # wraps around smoothly
+    img = np.repeat(np.repeat(row[None, :, None], h, 0), 3, 2)
+    img[0] = 0  # marks the top row: the writer must not turn the image over
+    pano, info = fp.equirect_from(img, "equirect", "mono.jpg")
+    assert pano.shape == (h, 2 * h, 3) and np.array_equal(pano, img)
+    assert info["size"] == [2 * h, h] and info["taken"] == "the whole image"
+    assert info["seams"]["wrap_column_diff"] <= 2 * info["seams"]["adjacent_column_step"] + 1
+    with pytest.raises(fp.VerifyError, match="2:1"):
+        fp.equirect_from(img[:, :-2], "equirect", "narrow.jpg")
+    stereo = np.vstack([img, 255 - img])
+    with pytest.raises(fp.VerifyError, match="2:1"):
+        fp.equirect_from(stereo, "equirect", "stereo.jpg")
+    top, info = fp.equirect_from(stereo, "equirect_stereo_tb", "tb.jpg")
+    assert np.array_equal(top, img) and info["size"] == [2 * h, h]
+
+
+def test_make_scene_writes_an_equirect_scene_from_an_archive(tmp_path, monkeypatch):
+    """An ``equirect`` scene end to end on a stand-in npm tarball: the image is verified by
+    sha256, written as OUT/<name>.png, and the index files name its source and licence."""
+    pkg_dir = tmp_path / "pkg"
+    (pkg_dir / "package").mkdir(parents=True)
+    img = np.zeros((8, 16, 3), np.uint8)
+    img[:4] = (10, 200, 30)
+    _, png = cv2.imencode(".png", img)
+    (pkg_dir / "package" / "pano.png").write_bytes(png.tobytes())
+    (pkg_dir / "package" / "LICENSE").write_text("Stand-in licence\n")
+    tgz = tmp_path / "stand-in-1.0.0.tgz"
+
+    with tarfile.open(tgz, "w:gz") as t:
+        t.add(pkg_dir / "package", arcname="package")
+    lic_sha = fp.sha256_bytes(b"Stand-in licence\n")
+    monkeypatch.setitem(
+        fp.PACKAGES,
+        "stand-in",
+        {
+            "registry": "npm",
+            "name": "stand-in",
+            "version": "1.0.0",
+            "url": "https://example.invalid/stand-in",
+            "archive_sha256": "0" * 64,
+            "package_licence": ("package/LICENSE", lic_sha, "stand-in"),
+        },
+    )
+    sc = {
+        "name": "stand_in_pano",
+        "kind": "equirect",
+        "package": "stand-in",
+        "optional": True,
+        "group": "extra",
+        "title": "Stand-in panorama",
+        "file": ("package/pano.png", fp.sha256_bytes(png.tobytes())),
+        "licence_file": ("package/LICENSE", lic_sha),
+        "licence": "MIT (per package)",
+        "author": "nobody",
+    }
+    monkeypatch.setattr(fp, "SCENES", [sc])
+    out = tmp_path / "out"
+    out.mkdir()
+    arc = fp.Archive(tgz)
+    (out / ".meta").mkdir()
+    (out / ".meta" / "package-stand-in.txt").write_text("Stand-in licence\n")
+    fp.make_scene(sc, arc, out)
+    fp.write_index(out)
+    assert np.array_equal(cv2.imread(str(out / "stand_in_pano.png")), img)
+    manifest = json.loads((out / "MANIFEST.json").read_text())
+    m = manifest["scenes"]["stand_in_pano"]
+    assert m["size"] == [16, 8] and m["source_files"]["equirect"]["path"] == "package/pano.png"
+    assert "Stand-in licence" in (out / "LICENSE").read_text()
+    bad = dict(sc, name="bad", file=("package/pano.png", "f" * 64))
+    with pytest.raises(fp.VerifyError, match="sha256"):
+        fp.make_scene(bad, arc, out)
+
+
+def test_groups_select_the_scenes(capsys):
+    assert fp.main(["--list", "--with-extra", "--no-default", "unused"]) == 0
+    names = [ln.split()[0] for ln in capsys.readouterr().out.splitlines()]
+    assert names and all(n.startswith("aframe_") for n in names)
+    assert {s["kind"] for s in fp.SCENES if s["group"] == "extra"} == {"equirect", "cube_gl"}
+    assert fp.main(["--list", "unused"]) == 0
+    assert "aframe_" not in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        fp.main(["--list", "--no-default", "unused"])
