@@ -98,11 +98,12 @@ def done(marker: Path, what: str) -> bool:
 
 
 def link_locations(src: Path, names: list[str], dst: Path) -> Path:
-    """A folder of symlinks to the chosen location folders of a cube-map tree."""
+    """A folder of symlinks to the chosen locations of a cube-map tree: location folders (the
+    faces layouts) or panorama files (the equirect layout)."""
     dst.mkdir(parents=True, exist_ok=True)
     for name in names:
-        if not (src / name).is_dir():
-            print(f"pipeline: {src / name}: no such cube-map location", file=sys.stderr)
+        if not (src / name).exists():
+            print(f"pipeline: {src / name}: no such cube-map location or panorama", file=sys.stderr)
             sys.exit(2)
         link = dst / name
         if not link.exists():

@@ -107,6 +107,12 @@ def _floats(text: str | None, name: str):
 )
 @click.option("--seed", type=int, default=None, help="Seed of the RANSAC and bootstrap draws [0].")
 @click.option(
+    "--ours",
+    "ours_label",
+    default=None,
+    help="With --calibration: the label of the headline model among the checkpoints [ours].",
+)
+@click.option(
     "--threads",
     type=int,
     default=0,
@@ -114,7 +120,7 @@ def _floats(text: str | None, name: str):
     help="Torch CPU threads for learned methods; 0 = auto (idle CPUs by load average, or OMP_NUM_THREADS).",
 )
 def evaluate_cmd(
-    set_dirs, out_dir, config_file, threads, calibrate, calibration, scales, rect_scales, extra, seed, **_
+    set_dirs, out_dir, config_file, threads, calibrate, calibration, scales, rect_scales, extra, seed, ours_label, **_
 ):
     """Evaluate keypoints and descriptors of several methods on the fisheye/perspective
     pairs of a hybrid shard set (repeatability, matching score, precision, matches).
@@ -139,7 +145,7 @@ def evaluate_cmd(
     from ..io import InputError
 
     if calibrate or calibration:
-        _protocol(set_dirs, out_dir, calibrate, calibration, scales, rect_scales, extra, seed, threads, **_)
+        _protocol(set_dirs, out_dir, calibrate, calibration, scales, rect_scales, extra, seed, ours_label, threads, **_)
         return
     if len(set_dirs) != 1:
         raise InputError("SET: give one set (several sets are pooled only by --calibrate / --calibration)")
@@ -157,7 +163,7 @@ def evaluate_cmd(
     click.echo(f"wrote {path} and {path.parent / 'report.md'}")
 
 
-def _protocol(set_dirs, out_dir, calibrate, calibration, scales, rect_scales, extra, seed, threads, **opts):
+def _protocol(set_dirs, out_dir, calibrate, calibration, scales, rect_scales, extra, seed, ours_label, threads, **opts):
     """``--calibrate`` / ``--calibration``: eval/protocol.py, configured by its ProtocolConfig and the flags."""
     import dataclasses
 
@@ -183,6 +189,8 @@ def _protocol(set_dirs, out_dir, calibrate, calibration, scales, rect_scales, ex
         changes["extra"] = extra
     if seed is not None:
         changes["seed"] = int(seed)
+    if ours_label is not None:
+        changes["ours"] = ours_label
     cfg = dataclasses.replace(cfg, **changes)
     if opts.get("device") is not None:
         cfg.method.device = opts["device"]

@@ -8,9 +8,12 @@ Two steps over one or more ``hybrid`` sets (pooled):
    ``scales`` (``METHOD@rect``: every scale of ``rect_scales`` of the rectified-views
    control), features are extracted once at the floor of the method's threshold grid
    (``MethodConfig.detect_floor``) and scored at every threshold of its grid (learned
-   methods; the OpenCV detectors keep their own defaults and only get a scale). A threshold
-   applied afterwards by score is exactly extraction at that threshold (the keypoints are the
-   score-sorted maxima above it), so one extraction serves the whole grid. The rule, the same
+   methods; the OpenCV detectors keep their own defaults and only get a scale). The threshold
+   is a minimum on the score the method reports for each keypoint (ALIKED: the sub-pixel
+   refined score, which differs from the score its detection threshold compares), applied to
+   the floor's keypoints, so one extraction serves the whole grid; a model ships it as
+   ``InferenceConfig.min_score`` with its detection threshold at the floor, which gives exactly
+   the keypoints scored here (tests/hybridpoint/eval/test_protocol.py). The rule, the same
    for every method: the highest MMS@3 among the (scale, threshold) points whose correct
    matches per pair are at least ``min_correct_vs_sift`` times SIFT's at scale 1 on the same
    pairs (the most correct matches when no point qualifies). Ties go to the smaller scale.
@@ -29,6 +32,7 @@ A *peer* is every method that is not a checkpoint of ours: the untrained start
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import re
@@ -179,7 +183,7 @@ def _build(specs: list[MethodSpec], cfg: ProtocolConfig) -> dict:
 
 def _base_key(spec: MethodSpec) -> tuple:
     """Variants with the same key see perspective images identically (only the fisheye path differs)."""
-    return (spec.kind, spec.extra.get("base", spec.label), spec.checkpoint)
+    return (spec.kind, spec.extra.get("base", spec.label), spec.checkpoint, spec.extra.get("rule"))
 
 
 def _chunk_features(c, images, fisheye, cameras, caches, spec_of) -> dict:
@@ -364,17 +368,35 @@ def evaluate(set_dirs, out_dir: str | Path, calibration: str | Path, cfg: Protoc
         pts = [("cal", c["threshold"], m1, m2)] + [(f"k{a}", None, a, b) for a, b in cfg.counts]
         jobs.append((spec.label, v, pts))
         kinds[spec.label] = "ours" if is_ours(spec) else "peer"
+    built = _build([j[1] for j in jobs], cfg)
     for tok in (t.strip() for t in cfg.extra.split(",")):
         if tok:
             label, _, th = tok.rpartition(":")
             try:
-                t = float(th)
+                t, scale = float(th), float(label.partition("@")[2])
             except ValueError:
-                raise InputError(f"--extra: bad entry {tok!r} (expected VARIANT:THRESHOLD, e.g. ours@2:0.15)") from None
-            spec = _variant_spec(label, cfg.checkpoint or None)
-            jobs.append((f"{label} t{t:g}", spec, [("cal", t, m1, m2)]))
-            kinds[f"{label} t{t:g}"] = "ours" if is_ours(spec) else "peer"
-    rows, details, sets = _run(set_dirs, out_dir, cfg, jobs, _build([j[1] for j in jobs], cfg), rotation=True)
+                raise InputError(
+                    f"--extra: bad entry {tok!r} (expected METHOD@SCALE:THRESHOLD, e.g. ours@2:0.15)"
+                ) from None
+            known = {b.label: b for b in base_specs(cfg)}
+            b = known.get(label.partition("@")[0])
+            if b is None:
+                raise InputError(f"--extra: {tok}: expected METHOD@SCALE:T with METHOD one of --methods")
+            spec = MethodSpec(label, b.kind, b.checkpoint, {"fisheye_scale": scale, "base": b.label})
+            name, method = f"{label} t{t:g}", None
+            if spec.kind in ("ours", "start") and "rect_scale" not in spec.extra:
+                # the checkpoint's own rule: extracted at its detection threshold, no floor, no score filter
+                method = build_method(spec, dataclasses.replace(cfg.method, detect_floor=False))
+                if getattr(method, "family", "") == "aliked":
+                    method.model.inference = dataclasses.replace(method.model.inference, threshold=t, min_score=0.0)
+            if method is None or getattr(method, "family", "") != "aliked":
+                raise InputError(f"--extra: {tok}: only an aliked-family checkpoint (or start) takes a rule VARIANT:T")
+            spec = MethodSpec(f"{spec.label}:rule{t:g}", spec.kind, spec.checkpoint, {**spec.extra, "rule": t})
+            method.name = spec.label
+            built[spec.label] = method
+            jobs.append((name, spec, [("cal", None, m1, m2)]))
+            kinds[name] = "ours" if is_ours(spec) else "peer"
+    rows, details, sets = _run(set_dirs, out_dir, cfg, jobs, built, rotation=True)
     eps = tuple(float(e) for e in cfg.eps)
     summary = summarise(rows, kinds, cfg, eps)
     summary["calibration"] = {

@@ -37,6 +37,9 @@ class InferenceConfig:
     nms_radius: int = 2
     threshold: float = 0.2  # detection threshold on the score map (ALIKED's published default)
     border: int = 2
+    # keypoints whose refined score (the one returned) is below this are dropped after detection:
+    # the form of threshold that hybrid-eval --calibrate chooses (eval/protocol.py); 0 = none
+    min_score: float = 0.0
 
 
 def published_weights(variant: str) -> Path:
@@ -186,6 +189,9 @@ class HybridAliked(nn.Module):
             per = []
             for th in thresholds:
                 kp, sc = detect(score, max_keypoints, float(th), nr, inf.border, vm)[0]
+                if inf.min_score > 0:
+                    keep = sc >= inf.min_score
+                    kp, sc = kp[keep], sc[keep]
                 desc = self.net.descriptors(fmap, [kp])[0]
                 kp = down_coords(kp, s) if s != 1.0 else kp
                 if as_tensors:
