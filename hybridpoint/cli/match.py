@@ -1,10 +1,15 @@
-"""`hybrid-match`: match one fisheye image with one perspective image. Only parses and calls."""
+"""`hybrid-match`: match one fisheye image with one perspective image. Parses, overrides, calls."""
 
 from __future__ import annotations
 
 import click
 
+from ..io import InputError
 from .common import run_cli
+
+# the limits of --fisheye-scale and --detection-threshold (checked before any model is loaded)
+MAX_FISHEYE_SCALE = 8.0
+MIN_SCALED_SIDE = 32  # px a side of the fisheye image at --fisheye-scale: ALIKED's coarsest level is 1/32
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -42,6 +47,23 @@ from .common import run_cli
 @click.option(
     "--threshold", type=float, default=3.0, show_default=True, help="RANSAC inlier threshold, perspective pixels."
 )
+@click.option(
+    "--fisheye-scale",
+    type=float,
+    default=None,
+    metavar="S",
+    help="Upsample the fisheye image by S (0 < S <= 8) before detection, for aliked-family checkpoints "
+    "(the shipped model). Default: the checkpoint's own rule (the shipped model: 2). Example: 1.5.",
+)
+@click.option(
+    "--detection-threshold",
+    type=float,
+    default=None,
+    metavar="T",
+    help="Detection threshold T (0 <= T < 1) on the score map of a HybridPoint checkpoint (lower: more keypoints; "
+    "--threshold is RANSAC's). Default: the checkpoint's own (the shipped model: 0.15; paper-family "
+    "checkpoints: 0.015). Example: 0.1.",
+)
 @click.option("--max-fisheye", type=int, default=1000, show_default=True, help="Top fisheye keypoints by score.")
 @click.option("--max-perspective", type=int, default=300, show_default=True, help="Top perspective keypoints by score.")
 @click.option(
@@ -68,6 +90,8 @@ def match_cmd(
     estimate,
     model,
     threshold,
+    fisheye_scale,
+    detection_threshold,
     max_fisheye,
     max_perspective,
     threads,
@@ -84,7 +108,13 @@ def match_cmd(
       hybrid-match fe.png persp.png --camera camera.json --checkpoint runs/demo/finetune/checkpoint.pt --out runs/match
       hybrid-match fe.png persp.png --camera calib_results.txt --checkpoint runs/demo/finetune/checkpoint.pt \\
           --perspective-K 500,500,319.5,239.5 --estimate --model rotation --out runs/match
+      hybrid-match fe.png persp.png --camera camera.json --fisheye-scale 1.5 --detection-threshold 0.1 --out runs/match
     """
+    check_overrides(fisheye_scale, detection_threshold)
+    if fisheye_scale is not None:
+        from ..geometry.cameras import load_camera
+
+        check_scaled_size(load_camera(camera_path), fisheye_scale)
     from ..eval.estimate import EstimateConfig
     from ..eval.matching import MatchConfig, match_images, parse_K
     from ..eval.methods import OPENCV_METHODS, configure_torch_threads
@@ -99,6 +129,8 @@ def match_cmd(
         max_perspective=max_perspective,
         estimate=estimate,
         estimate_cfg=EstimateConfig(model=model, threshold_px=threshold),
+        fisheye_scale=fisheye_scale,
+        detection_threshold=detection_threshold,
     )
     res = match_images(fisheye, perspective, camera_path, out_dir, cfg, K)
     click.echo(
@@ -108,6 +140,24 @@ def match_cmd(
         e = res["estimate"]
         err = "n/a" if e["mean_inlier_error_px"] is None else f"{e['mean_inlier_error_px']:.2f}"
         click.echo(f"{e['model']}: {e['inliers']}/{e['matches']} inliers, mean inlier error {err} px")
+
+
+def check_overrides(fisheye_scale: float | None, threshold: float | None) -> None:
+    """InputError (one line, exit 2) for a --fisheye-scale outside (0, 8] or a --detection-threshold outside [0, 1)."""
+    if fisheye_scale is not None and not 0 < fisheye_scale <= MAX_FISHEYE_SCALE:
+        raise InputError(f"--fisheye-scale: expected 0 < S <= {MAX_FISHEYE_SCALE:g}, got {fisheye_scale:g}")
+    if threshold is not None and not 0 <= threshold < 1:
+        raise InputError(f"--detection-threshold: expected 0 <= T < 1, got {threshold:g}")
+
+
+def check_scaled_size(camera, fisheye_scale: float) -> None:
+    """InputError when the fisheye image (the camera's size) at ``fisheye_scale`` is under MIN_SCALED_SIDE a side."""
+    w, h = round(camera.width * fisheye_scale), round(camera.height * fisheye_scale)
+    if min(w, h) < MIN_SCALED_SIDE:
+        raise InputError(
+            f"--fisheye-scale: {fisheye_scale:g} makes the {camera.width}x{camera.height} fisheye image {w}x{h}; "
+            f"the model needs at least {MIN_SCALED_SIDE} px a side"
+        )
 
 
 def main(argv=None):

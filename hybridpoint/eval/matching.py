@@ -7,6 +7,7 @@ the matches are deterministic (tests check it against cv2.BFMatcher with crossCh
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,6 +82,8 @@ class MatchConfig:
     max_perspective: int = 300  # top perspective keypoints by score
     estimate: bool = False  # also fit the ray-space homography / rotation with RANSAC
     estimate_cfg: Any = None  # an estimate.EstimateConfig; None = its defaults
+    fisheye_scale: float | None = None  # override of the checkpoint's fisheye upsampling (aliked family)
+    detection_threshold: float | None = None  # override of the checkpoint's detection threshold
 
 
 def parse_K(text: str) -> np.ndarray:
@@ -109,6 +112,49 @@ def parse_K(text: str) -> np.ndarray:
     if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and abs(np.linalg.det(K)) > 0):
         raise InputError(f"--perspective-K: not a valid intrinsics matrix: {K.tolist()}")
     return K
+
+
+def apply_overrides(method, spec, fisheye_scale: float | None = None, threshold: float | None = None):
+    """``method`` (built from ``spec``) with the checkpoint's inference rule overridden; returns it.
+
+    aliked family (the model has ``inference``): ``inference.fisheye_scale`` and
+    ``inference.threshold`` replaced. Paper family: the threshold is the method's
+    ``MethodConfig.threshold``; it has no fisheye rule, so ``fisheye_scale`` is refused
+    (``--method ours@S`` upsamples its fisheye image). Other methods, and a fisheye scale
+    on top of ``METHOD@S`` / ``METHOD@rect``, are refused.
+    """
+    from ..io import InputError
+    from .methods import HybridPointMethod
+
+    if fisheye_scale is None and threshold is None:
+        return method
+    given = " and ".join(
+        f for f, v in (("--fisheye-scale", fisheye_scale), ("--detection-threshold", threshold)) if v is not None
+    )
+    target = method
+    while not isinstance(target, HybridPointMethod) and hasattr(target, "base"):
+        target = target.base  # METHOD@S, METHOD@rect: the wrapped method
+    if not isinstance(target, HybridPointMethod):
+        raise InputError(
+            f"{given}: method {spec.label} is not a HybridPoint checkpoint "
+            "(they apply to --method ours or LABEL=CHECKPOINT)"
+        )
+    if fisheye_scale is not None and ({"fisheye_scale", "rect_scale"} & set(spec.extra)):
+        raise InputError(
+            f"--fisheye-scale: --method {spec.label} sets the fisheye image's scale already; give one of them"
+        )
+    inference = getattr(target.model, "inference", None)
+    if inference is not None:
+        changes = {"fisheye_scale": fisheye_scale, "threshold": threshold}
+        target.model.inference = dataclasses.replace(inference, **{k: v for k, v in changes.items() if v is not None})
+        return method
+    if fisheye_scale is not None:
+        raise InputError(
+            f"--fisheye-scale: {target.checkpoint} is a paper-family checkpoint, which has no fisheye rule to override "
+            "(METHOD@S upsamples any method's fisheye image by S, e.g. --method ours@2 with --checkpoint)"
+        )
+    target.cfg = dataclasses.replace(target.cfg, threshold=threshold)
+    return method
 
 
 def match_images(
@@ -154,7 +200,7 @@ def match_images(
             f"the camera {camera_path} is {camera.width}x{camera.height}"
         )
     clock.lap("read")
-    method = build_method(specs[0])
+    method = apply_overrides(build_method(specs[0]), specs[0], cfg.fisheye_scale, cfg.detection_threshold)
     clock.lap("load")
     f1, f2 = method.extract_batch([img1, img2], [True, False])  # the first is the fisheye image
     clock.lap("extract")

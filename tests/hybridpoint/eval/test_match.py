@@ -178,3 +178,152 @@ def test_stage_timings_and_fisheye_points_inside_the_circle(pair, tmp_path):
     )
     x1 = np.array(res["matches"])[:, :2]
     assert CAM.unproject(x1)[1].all() and res["num_matches"] > 20
+
+
+# -- --fisheye-scale and --detection-threshold: the checkpoint's inference rule overridden ----------
+
+SMALL = CAM.resized(192, 192)
+K_SMALL = np.array([[96.0, 0, 95.5], [0, 96.0, 71.5], [0, 0, 1]])
+
+
+@pytest.fixture(scope="module")
+def small_pair(pair, tmp_path_factory):
+    """The pair at 192x192 / 192x144: the shipped model runs on it in about a second."""
+    d = tmp_path_factory.mktemp("small")
+    fe = cv2.resize(cv2.imread(str(pair / "fe.png"), cv2.IMREAD_GRAYSCALE), (192, 192), interpolation=cv2.INTER_AREA)
+    persp = render_perspective(fe, SMALL, K_SMALL, R, (192, 144))
+    cv2.imwrite(str(d / "fe.png"), fe)
+    cv2.imwrite(str(d / "persp.png"), persp)
+    save_camera(SMALL, d / "camera.json")
+    return d, fe, persp
+
+
+def _match(small_pair, out, *extra):
+    d = small_pair[0]
+    args = [d / "fe.png", d / "persp.png", "--camera", d / "camera.json", "--threads", "1", "--out", out]
+    args += ["--max-fisheye", "100000", "--max-perspective", "100000", *extra]
+    assert run(args) == 0
+    return json.loads((out / "matches.json").read_text())
+
+
+def _predicted(feats):
+    """What hybrid-match reports for API features (fisheye, perspective) with no budget:
+    the fisheye keypoints with a valid ray, all perspective ones, and their mutual nearest neighbours."""
+    from hybridpoint.eval.matching import mutual_nearest_neighbours
+
+    f1, f2 = feats
+    keep = SMALL.unproject(f1["keypoints"].astype(np.float64))[1]
+    kp1, d1 = f1["keypoints"][keep], f1["descriptors"][keep]
+    m = mutual_nearest_neighbours(d1, f2["descriptors"], binary=False)
+    return [int(keep.sum()), len(f2["keypoints"])], np.column_stack([kp1[m[:, 0]], f2["keypoints"][m[:, 1]]])
+
+
+def _check_same(res, feats):
+    counts, xy = _predicted(feats)
+    assert res["keypoints"] == counts and res["num_matches"] == len(xy)
+    np.testing.assert_allclose(np.array(res["matches"]).reshape(-1, 5)[:, :4], xy, atol=1e-3)
+
+
+def test_detection_threshold_and_fisheye_scale_override_the_shipped_rule(small_pair, tmp_path):
+    import dataclasses
+
+    from hybridpoint.models import HybridPoint
+
+    _, fe, persp = small_pair
+    default = _match(small_pair, tmp_path / "default")
+    low = _match(small_pair, tmp_path / "t", "--detection-threshold", "0.05")
+    scaled = _match(small_pair, tmp_path / "s", "--fisheye-scale", "1.5")
+    both = _match(small_pair, tmp_path / "ts", "--fisheye-scale", "3", "--detection-threshold", "0.3")
+
+    # the independent computation: the shipped model through the Python API (after the CLI runs, which
+    # set torch's threads to 1), extraction cap as hybrid-eval's MethodConfig (5000)
+    model = HybridPoint.load()
+    own = model.inference
+    assert (own.fisheye_scale, own.threshold) != (1.5, 0.05)  # the overrides are real changes
+
+    def api(**change):
+        model.inference = dataclasses.replace(own, **change)
+        return model.extract([fe, persp], max_keypoints=5000, fisheye=[True, False])
+
+    _check_same(default, api())
+    assert default["method"]["inference"] == dataclasses.asdict(own)
+    _check_same(low, model.extract([fe, persp], max_keypoints=5000, fisheye=[True, False], threshold=0.05))
+    _check_same(low, api(threshold=0.05))
+    assert low["method"]["inference"] == {**dataclasses.asdict(own), "threshold": 0.05}
+    _check_same(scaled, api(fisheye_scale=1.5))
+    assert scaled["method"]["inference"] == {**dataclasses.asdict(own), "fisheye_scale": 1.5}
+    _check_same(both, api(fisheye_scale=3.0, threshold=0.3))
+    # and they change what is extracted: a lower threshold keeps more keypoints in both images,
+    # another fisheye scale other fisheye keypoints (the perspective image is untouched)
+    assert low["keypoints"][0] > default["keypoints"][0] and low["keypoints"][1] > default["keypoints"][1]
+    assert scaled["keypoints"][1] == default["keypoints"][1] and scaled["matches"] != default["matches"]
+    # the shipped checkpoint itself is not changed
+    assert HybridPoint.load().inference == own
+
+
+def test_detection_threshold_of_a_paper_family_checkpoint(small_pair, tmp_path, capsys):
+    import torch
+
+    from hybridpoint.models import HybridPoint, build_model
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "tiny.pt"
+    HybridPoint(build_model("tiny")).save(ckpt)
+    model = HybridPoint.load(ckpt)
+    assert not hasattr(model, "inference")
+    _, fe, persp = small_pair
+    # as hybrid-eval's HybridPointMethod runs it (MethodConfig: cap 5000, NMS radius 4, threshold 0.015);
+    # T: the median score at the default threshold (an untrained heatmap is flat near 1/65), so
+    # that T keeps about half the keypoints
+    base = model.extract([fe, persp], max_keypoints=5000, nms_radius=4, threshold=0.015)
+    t = float(f"{np.median(np.concatenate([f['scores'] for f in base])):.6f}")
+    res = _match(small_pair, tmp_path / "o", "--checkpoint", ckpt, "--detection-threshold", str(t))
+    feats = model.extract([fe, persp], max_keypoints=5000, nms_radius=4, threshold=t)
+    _check_same(res, feats)
+    assert res["method"]["threshold"] == t
+    n, n0 = [len(f["keypoints"]) for f in feats], [len(f["keypoints"]) for f in base]
+    assert 0 < n[0] < n0[0] and 0 < n[1] < n0[1] and res["num_matches"] > 0, (n, n0)  # T changed something
+    # it has no fisheye rule: --fisheye-scale is refused in one line
+    capsys.readouterr()
+    d = small_pair[0]
+    args = [d / "fe.png", d / "persp.png", "--camera", d / "camera.json", "--checkpoint", ckpt]
+    assert run(args + ["--fisheye-scale", "2", "--out", tmp_path / "no"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "paper-family" in err and "ours@2" in err
+    assert not (tmp_path / "no" / "matches.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("extra", "says"),
+    [
+        (["--fisheye-scale", "0"], "--fisheye-scale: expected 0 < S <= 8"),
+        (["--fisheye-scale", "-1.5"], "--fisheye-scale: expected 0 < S <= 8"),
+        (["--fisheye-scale", "8.01"], "--fisheye-scale: expected 0 < S <= 8"),
+        (["--fisheye-scale", "nan"], "--fisheye-scale: expected 0 < S <= 8"),
+        (["--fisheye-scale", "0.1"], "makes the 192x192 fisheye image 19x19"),
+        (["--detection-threshold", "-0.01"], "--detection-threshold: expected 0 <= T < 1"),
+        (["--detection-threshold", "1"], "--detection-threshold: expected 0 <= T < 1"),
+        (["--detection-threshold", "0.1", "--method", "sift"], "method sift is not a HybridPoint checkpoint"),
+        (["--fisheye-scale", "1", "--method", "ours@2"], "--method ours@2 sets the fisheye image's scale already"),
+    ],
+)
+def test_bad_overrides_exit_2_with_one_line(small_pair, tmp_path, capsys, extra, says):
+    d = small_pair[0]
+    args = [d / "fe.png", d / "persp.png", "--camera", d / "camera.json", "--out", tmp_path / "o", *extra]
+    assert run(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("hybrid-match: error: ") and err.count("\n") == 1 and says in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_help_shows_the_override_flags_with_the_shipped_defaults(capsys):
+    from hybridpoint.models import read_checkpoint, shipped_checkpoint
+
+    assert run(["--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    inf = read_checkpoint(shipped_checkpoint())["inference"]
+    assert "--fisheye-scale S Upsample the fisheye image by S (0 < S <= 8)" in text
+    assert f"(the shipped model: {inf['fisheye_scale']:g})" in text
+    assert "--detection-threshold T Detection threshold T (0 <= T < 1)" in text
+    assert f"(the shipped model: {inf['threshold']:g};" in text
+    assert "--fisheye-scale 1.5 --detection-threshold 0.1" in text  # the example
