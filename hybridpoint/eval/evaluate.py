@@ -22,6 +22,7 @@ from ..config import to_dict
 from ..interrupt import remove_temps
 from ..io import InputError, atomic_path, write_json_atomic, write_png_atomic, write_text_atomic
 from . import metrics
+from .matching import build_matcher, check_matcher
 from .methods import Features, Method, MethodConfig, build_method, parse_methods
 
 SYNTHETIC_EPS = (3.0, 5.0)  # paper: GTAV-Hybrid and KITTI-360
@@ -42,6 +43,7 @@ class EvalConfig:
     figures: int = 4  # pairs drawn as match figures (evenly spaced over the set, fixed)
     chunk: int = 32  # samples per feature-cache file (and per extraction round)
     limit: int = 0  # evaluate only the first N samples (0 = all)
+    matcher: str = "mnn"  # mnn (mutual nearest neighbours, the paper's), ratio (Lowe 0.8 + mutual) or lightglue
     method: MethodConfig = field(default_factory=MethodConfig)
 
 
@@ -194,7 +196,9 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
     for name in ("max_fisheye", "max_perspective", "chunk"):
         if getattr(cfg, name) < 1:
             raise InputError(f"{name}: must be at least 1, got {getattr(cfg, name)}")
+    check_matcher(cfg.matcher)
     methods = [build_method(s, cfg.method) for s in specs]
+    matchers = {m.name: build_matcher(cfg.matcher, m, cfg.method.device) for m in methods}  # refusals before any work
     set_digest = hashlib.sha256((Path(set_dir) / "index.json").read_bytes()).hexdigest()
     caches = [FeatureCache(out_dir / "features", m, set_digest, cfg.chunk) for m in methods]
     for d in (out_dir, out_dir / "figures", *(c.dir for c in caches)):  # what a killed run was writing
@@ -215,7 +219,19 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
                 views = feats[pos + 1 : pos + 1 + len(s["perspective/image"])]
                 pos += 1 + len(views)
                 rows.extend(
-                    _score_sample(s, f1, views, m, eps, cfg, fig_samples, fig_rows, camera_from_json, draw_matches)
+                    _score_sample(
+                        s,
+                        f1,
+                        views,
+                        m,
+                        eps,
+                        cfg,
+                        fig_samples,
+                        fig_rows,
+                        camera_from_json,
+                        draw_matches,
+                        matchers[m.name],
+                    )
                 )
             bar.update(len(samples))
     bar.close()
@@ -231,6 +247,7 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
             "set_kind": "real" if real else "synthetic",
             "samples": n,
             "method_details": {m.name: m.describe() for m in methods},
+            "matcher_details": {name: mt.describe() for name, mt in matchers.items()},
             "fisheye_size": [int(first["fisheye/image"].shape[1]), int(first["fisheye/image"].shape[0])],
             "perspective_size": [int(first["perspective/image"].shape[2]), int(first["perspective/image"].shape[1])],
         },
@@ -245,8 +262,11 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
     return results_path
 
 
-def _score_sample(s, f1, views, method, eps, cfg, fig_samples, fig_rows, camera_from_json, draw_matches) -> list[dict]:
+def _score_sample(
+    s, f1, views, method, eps, cfg, fig_samples, fig_rows, camera_from_json, draw_matches, matcher=None
+) -> list[dict]:
     camera = camera_from_json(s["fisheye/camera"])
+    fisheye_size = (s["fisheye/image"].shape[1], s["fisheye/image"].shape[0])
     out = []
     sid = str(s["source/id"])
     K_views = len(views)
@@ -267,6 +287,8 @@ def _score_sample(s, f1, views, method, eps, cfg, fig_samples, fig_rows, camera_
             method.binary,
             cfg.max_fisheye,
             cfg.max_perspective,
+            matcher=matcher,
+            sizes=(fisheye_size, (w, h)),
         )
         groups = [g for g in (s.get("source/group"), axis_group(K, H, cfg.axis_edges)) if g]
         pid = f"{sid}#{k}"
@@ -276,7 +298,8 @@ def _score_sample(s, f1, views, method, eps, cfg, fig_samples, fig_rows, camera_
             ok = err <= e0
             kp1 = f1.keypoints[kept.idx1[matches[:, 0]]] if len(matches) else np.zeros((0, 2))
             kp2 = f2.keypoints[kept.idx2[matches[:, 1]]] if len(matches) else np.zeros((0, 2))
-            label = f"{method.name}: {int(ok.sum())}/{len(matches)} correct at eps={e0:g}px   ({pid})"
+            who = method.name if cfg.matcher == "mnn" else f"{method.name} ({cfg.matcher})"
+            label = f"{who}: {int(ok.sum())}/{len(matches)} correct at eps={e0:g}px   ({pid})"
             fig_rows.setdefault(f"{int(s['index']):05d}_{pid}", []).append(
                 draw_matches(s["fisheye/image"], s["perspective/image"][k], kp1, kp2, ok, label)
             )

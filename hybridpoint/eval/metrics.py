@@ -151,8 +151,15 @@ def pair_metrics(
     binary: bool,
     max1: int = 1000,
     max2: int = 300,
+    matcher=None,
+    sizes=None,
 ) -> tuple[dict, PairKeypoints, np.ndarray, np.ndarray]:
     """All metrics of one view pair.
+
+    ``matcher``: a matcher of ``matching.build_matcher`` (None: mutual nearest neighbours,
+    the paper's protocol); it matches the kept keypoints (their pixel positions, descriptors
+    and ``sizes`` = ((w1, h1), (w2, h2)), the sizes of the fisheye and perspective images,
+    which LightGlue needs). The metrics are the same for every matcher.
 
     Returns (values, kept, matches, errors): ``values`` has ``n1``, ``n2`` (kept
     shared-region keypoints), ``matches`` and per eps ``rep@e``, ``mms@e``,
@@ -163,7 +170,13 @@ def pair_metrics(
     kept = shared_keypoints(kp1, s1, kp2, s2, to_perspective, to_fisheye, max1, max2)
     d1 = np.asarray(d1)[kept.idx1]
     d2 = np.asarray(d2)[kept.idx2]
-    matches = mutual_nearest_neighbours(d1, d2, binary)
+    if matcher is None or getattr(matcher, "name", "") == "mnn":  # the paper's matcher, scores not needed
+        matches = mutual_nearest_neighbours(d1, d2, binary)
+    else:
+        size1, size2 = sizes if sizes is not None else (None, None)
+        kp1_kept = np.asarray(kp1, dtype=np.float64).reshape(-1, 2)[kept.idx1]
+        kp2_kept = np.asarray(kp2, dtype=np.float64).reshape(-1, 2)[kept.idx2]
+        matches, _ = matcher.match(kp1_kept, d1, size1, kp2_kept, d2, size2, binary)
     err = match_errors(matches, kept.x1_in_2, kept.x2)
     n1, n2, m = len(kept.idx1), len(kept.idx2), len(matches)
     values: dict = {"n1": n1, "n2": n2, "matches": m}

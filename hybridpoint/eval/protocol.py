@@ -46,7 +46,7 @@ from ..interrupt import remove_temps
 from ..io import InputError, read_json, write_json_atomic, write_text_atomic
 from . import metrics
 from .base import Features, MethodConfig
-from .evaluate import FeatureCache, _json_safe, axis_group, chunk_images, view_mapping
+from .evaluate import FeatureCache, _group_order, _json_safe, axis_group, chunk_images, view_mapping
 from .methods import METHOD_KINDS, MethodSpec, build_method, parse_methods
 
 ROT_AUC = (0.25, 0.5, 1.0)  # degrees
@@ -72,6 +72,9 @@ class ProtocolConfig:
     axis_edges: tuple[float, ...] = (30.0, 60.0)
     chunk: int = 16
     limit: int = 0  # per set: only the first N samples (0 = all)
+    # mnn (mutual nearest neighbours, the paper's), ratio (Lowe 0.8 + mutual) or lightglue (every method's
+    # pairs; the calibration's SIFT reference is matched with mnn under lightglue, which has no SIFT weights)
+    matcher: str = "mnn"
     method: MethodConfig = field(default_factory=lambda: MethodConfig(detect_floor=True))
 
 
@@ -131,13 +134,16 @@ def _keep(f: Features, threshold: float | None) -> Features:
     return Features(f.keypoints[m], f.scores[m], f.descriptors[m])
 
 
-def _pair_rows(sample, set_name, f1, views, binary, points, eps, cfg, rotation: bool, camera) -> list[dict]:
+def _pair_rows(
+    sample, set_name, f1, views, binary, points, eps, cfg, rotation: bool, camera, matcher=None
+) -> list[dict]:
     """Per view of one sample and per point (label, threshold, max1, max2): the metrics row."""
     from .rotation import pair_rotation
 
     out = []
     sid = str(sample["source/id"])
     h, w = sample["perspective/image"].shape[1:3]
+    sizes = ((sample["fisheye/image"].shape[1], sample["fisheye/image"].shape[0]), (w, h))
     for k, f2 in enumerate(views):
         K, H = sample["perspective/K"][k], sample["perspective/H"][k]
         to_p, to_f = view_mapping(camera, K, H, (w, h))
@@ -157,6 +163,8 @@ def _pair_rows(sample, set_name, f1, views, binary, points, eps, cfg, rotation: 
                 binary,
                 m1,
                 m2,
+                matcher=matcher,
+                sizes=sizes,
             )
             img = f"{set_name}/{sid}"
             row = {"id": f"{img}#{k}", "point": label, "image": img, "location": location_of(sid), "view": k, **values}
@@ -212,9 +220,19 @@ def _run(set_dirs, out_dir: Path, cfg: ProtocolConfig, jobs: list[tuple[str, Met
 
     from ..geometry.cameras import camera_from_json
     from ..shards import ShardSet
+    from .matching import build_matcher
 
     eps = tuple(float(e) for e in cfg.eps)
     spec_of = {spec.label: spec for _, spec, _ in jobs}
+    # every job's matcher, before any extraction (a method LightGlue has no weights for is refused here)
+    matchers = {
+        (name, spec.label): build_matcher(
+            reference_matcher(cfg.matcher) if name == "__reference__" else cfg.matcher,
+            built[spec.label],
+            cfg.method.device,
+        )
+        for name, spec, _ in jobs
+    }
     rows: list[dict] = []
     sets = [Path(d) for d in set_dirs]
     details = {label: m.describe() for label, m in built.items()}
@@ -241,8 +259,9 @@ def _run(set_dirs, out_dir: Path, cfg: ProtocolConfig, jobs: list[tuple[str, Met
                 for name, spec, points in jobs:
                     f, binary = feats[spec.label], built[spec.label].binary
                     views = f[pos + 1 : pos + 1 + nv]
+                    mt = matchers[(name, spec.label)]
                     for r in _pair_rows(
-                        s, set_dir.name, f[pos], views, binary, points, eps, cfg, rotation, cameras[pos]
+                        s, set_dir.name, f[pos], views, binary, points, eps, cfg, rotation, cameras[pos], mt
                     ):
                         rows.append({"method": name, "variant": spec.label, "set": set_dir.name, **r})
                 pos += 1 + nv
@@ -252,6 +271,11 @@ def _run(set_dirs, out_dir: Path, cfg: ProtocolConfig, jobs: list[tuple[str, Met
 
 
 # -- step 1: calibration ----------------------------------------------------------------------------
+
+
+def reference_matcher(matcher: str) -> str:
+    """The matcher of the calibration's SIFT reference: the run's, except mnn under lightglue (no SIFT weights)."""
+    return "mnn" if matcher == "lightglue" else matcher
 
 
 def calibrate(set_dirs, out_dir: str | Path, cfg: ProtocolConfig | None = None) -> Path:
@@ -311,7 +335,13 @@ def calibrate(set_dirs, out_dir: str | Path, cfg: ProtocolConfig | None = None) 
             f"{cfg.min_correct_vs_sift:g} x SIFT's at scale 1 on the same pairs; the most correct@3 if none qualifies; "
             "ties: the smaller scale, then the higher threshold"
         ),
-        "reference": {"variant": REFERENCE, "correct@3": ref_correct, "floor": floor},
+        "reference": {
+            "variant": REFERENCE,
+            "matcher": reference_matcher(cfg.matcher),
+            "correct@3": ref_correct,
+            "floor": floor,
+        },
+        "matcher": cfg.matcher,
         "sets": [str(s) for s in sets],
         "sets_index_sha256": {s.name: hashlib.sha256((s / "index.json").read_bytes()).hexdigest() for s in sets},
         "pairs": len(ref),
@@ -406,8 +436,10 @@ def evaluate(set_dirs, out_dir: str | Path, calibration: str | Path, cfg: Protoc
         "locations": cal.get("locations"),
         "pairs": cal["pairs"],
         "rule": cal["rule"],
+        "reference": cal["reference"],
         "chosen": {
-            k: {x: v[x] for x in ("variant", "scale", "threshold", "qualified")} for k, v in cal["methods"].items()
+            k: {x: v[x] for x in ("variant", "scale", "threshold", "qualified", "mms@3", "correct@3")}
+            for k, v in cal["methods"].items()
         },
     }
     summary["sets"] = {s.name: hashlib.sha256((s / "index.json").read_bytes()).hexdigest() for s in sets}
@@ -417,13 +449,16 @@ def evaluate(set_dirs, out_dir: str | Path, calibration: str | Path, cfg: Protoc
         if "sha256" in details[spec.label]
     }
     summary["method_details"] = details
+    summary["matcher"] = cfg.matcher
+    summary["calibration"]["matcher"] = cal.get("matcher", "mnn")  # a calibration made before --matcher: mnn
     summary["config"] = to_dict(cfg)
-    write_json_atomic(out_dir / "results.json", _json_safe({"pairs": rows}))
+    write_json_atomic(out_dir / "results.json", _json_safe({"matcher": cfg.matcher, "pairs": rows}))
     path = out_dir / "summary.json"
     write_json_atomic(path, _json_safe(summary))
     from .protocol_report import render_summary
 
-    write_text_atomic(out_dir / "report.md", render_summary(_json_safe(summary)))
+    report = render_summary(_json_safe(summary))
+    write_text_atomic(out_dir / "report.md", report)
     return path
 
 
@@ -501,7 +536,7 @@ def summarise(rows: list[dict], kinds: dict, cfg: ProtocolConfig, eps) -> dict:
         out["all"][m][p]["variant"] = rs[0]["variant"]
     cal = {m: by[(m, "cal")] for m in methods if (m, "cal") in by}
     for key in ("location", "set", "group"):
-        names = sorted({r[key] for r in rows if r[key] is not None})
+        names = sorted({r[key] for r in rows if r[key] is not None}, key=_group_order if key == "group" else None)
         out[f"by_{key}"] = {
             n: {
                 m: aggregate([r for r in rs if r[key] == n], eps)

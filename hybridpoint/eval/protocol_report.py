@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import math
 
+from .matching import MATCHER_TEXT
+
 POINT_TITLES = {
     "cal": "at its calibrated point (scale and threshold chosen on validation locations; top 1000/300)",
     "k1000": "at a fixed count: the top 1000 fisheye / 300 perspective keypoints, no threshold",
@@ -70,16 +72,44 @@ def breakdown_table(summary: dict, key: str) -> list[str]:
         return []
     counts = {n: max((a["pairs"] for a in groups[n].values()), default=0) for n in names}
     lines = [
-        f"| MMS@3 (correct) | " + " | ".join(f"{n} ({counts[n]})" for n in names) + " |",
+        "| MMS@3 (correct) | " + " | ".join(f"{n} ({counts[n]})" for n in names) + " |",
         "|" + " --- |" * (len(names) + 1),
     ]
     for m in summary["methods"]:
         if not any(m in groups[n] for n in names):
             continue
         cells = [
-            f"{_f(groups[n][m]['mms@3'])} ({_f(groups[n][m]['correct@3'], 1)})" if m in groups[n] else "-" for n in names
+            f"{_f(groups[n][m]['mms@3'])} ({_f(groups[n][m]['correct@3'], 1)})" if m in groups[n] else "-"
+            for n in names
         ]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _matching(summary: dict) -> str:
+    """The matcher sentence: which matcher ran (``--matcher``), and the calibration's where it differs."""
+    m = summary.get("matcher", "mnn")
+    text = f"Matcher: `{m}`, {MATCHER_TEXT.get(m, m)}"
+    c = summary.get("calibration", {}).get("matcher", m)
+    return text + (f" (the calibration was made with `{c}`)" if c != m else "")
+
+
+def choices_table(summary: dict) -> list[str]:
+    cal = summary.get("calibration", {})
+    ref = cal.get("reference", {})
+    lines = [
+        f"Floor of the rule: {_f(ref.get('floor'), 1)} correct matches per pair (1.2 x SIFT's "
+        f"{_f(ref.get('correct@3'), 1)} at scale 1 on the validation pairs).",
+        "",
+        "| method | chosen variant | scale | threshold | validation MMS@3 | validation correct@3 | above the floor |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for m, c in cal.get("chosen", {}).items():
+        th = "none" if c["threshold"] is None else f"{c['threshold']:g}"
+        lines.append(
+            f"| {m} | {c['variant']} | {c['scale']:g} | {th} | {_f(c.get('mms@3'))} | {_f(c.get('correct@3'), 1)} | "
+            f"{'yes' if c['qualified'] else 'no'} |"
+        )
     return lines
 
 
@@ -118,8 +148,8 @@ def render_summary(summary: dict, title: str = "Evaluation: the calibrated proto
         f"{summary['pairs']} fisheye/perspective pairs from {summary['images']} fisheye images of "
         f"{len(summary['locations'])} test locations ({', '.join(summary['locations'])}). Every method's fisheye "
         f"scale and detection threshold were chosen on {cal.get('pairs', '?')} validation pairs of other locations "
-        f"({', '.join(cal.get('locations') or [])}) by one rule: {cal.get('rule', '?')}. Matching: mutual nearest "
-        "neighbours; a match is correct within eps perspective pixels (docs/evaluation.md). Rotation: 2-point RANSAC "
+        f"({', '.join(cal.get('locations') or [])}) by one rule: {cal.get('rule', '?')}. {_matching(summary)}; "
+        "a match is correct within eps perspective pixels (docs/evaluation.md). Rotation: 2-point RANSAC "
         "on bearings from the matches and both calibrations, refit on the inliers; AUC of the rotation error up to "
         "0.25, 0.5 and 1 degree (a failed estimate counts as an error above every threshold).",
         "",
@@ -127,9 +157,14 @@ def render_summary(summary: dict, title: str = "Evaluation: the calibrated proto
         "",
         *headline(summary),
     ]
+    L += ["", "## The choices, made on the validation locations", "", *choices_table(summary)]
     for point in summary["points"]:
         L += ["", f"## Every method {POINT_TITLES.get(point, point)}", "", *point_table(summary, point)]
-    for key, title in (("location", "Per test location"), ("set", "Per set (fisheye camera)"), ("group", "Per view angle")):
+    for key, title in (
+        ("location", "Per test location"),
+        ("set", "Per set (fisheye camera)"),
+        ("group", "Per view angle"),
+    ):
         t = breakdown_table(summary, key)
         if t:
             L += ["", f"## {title} (calibrated point)", "", *t]

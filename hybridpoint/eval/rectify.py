@@ -176,6 +176,8 @@ class RectifiedViews(Method):
             raise InputError(f"method {name}: unknown rectified-view layout {layout!r} (known: {', '.join(LAYOUTS)})")
         self.base, self.name, self.scale, self.layout = base, name, float(scale), layout
         self.binary = base.binary
+        # the base method's score, so its threshold grid applies (eval/protocol.py)
+        self.threshold_grid, self.floor = base.threshold_grid, base.floor
         self._cache: OrderedDict[tuple[str, float], list[View]] = OrderedDict()
 
     def views(self, camera) -> list[View]:

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+from .matching import MATCHER_TEXT
 from .metrics import format_eps
 
 
 def _fmt(v, digits: int = 3) -> str:
     return "n/a" if v is None else f"{v:.{digits}f}"
+
+
+def _matcher_text(m: str) -> str:
+    return f"matcher `{m}`: {MATCHER_TEXT.get(m, m)}"
 
 
 def paper_table(methods: dict, group: str, eps) -> list[str]:
@@ -62,7 +67,8 @@ def render_report(results: dict) -> str:
         ),
         f"Keypoint budget: top {cfg['max_fisheye']} fisheye / {cfg['max_perspective']} perspective keypoints "
         "in the shared region; "
-        f"mutual nearest-neighbour matching; eps in perspective pixels: {', '.join(format_eps(x) for x in eps)}. "
+        f"{_matcher_text(cfg.get('matcher', 'mnn'))} (`--matcher`); "
+        f"eps in perspective pixels: {', '.join(format_eps(x) for x in eps)}. "
         "Definitions: docs/evaluation.md.",
         "",
         "## All pairs",

@@ -310,3 +310,19 @@ def test_errors_and_describe(cam):
     # scale: the view focal follows, and the table is cached per camera and scale
     m2 = rectify.RectifiedViews(GridStub(), "g", scale=1.5)
     assert m2.views(cam)[0].focal == pytest.approx(1.5 * F_FISH) and m2.views(cam) is m2.views(cam)
+
+
+def test_rectified_views_keep_the_base_threshold_grid():
+    from hybridpoint.eval.base import ALIKED_FLOOR, ALIKED_THRESHOLDS
+
+    class Scored(Method):
+        name, threshold_grid, floor = "scored", ALIKED_THRESHOLDS, ALIKED_FLOOR
+
+        def extract(self, image):
+            raise NotImplementedError
+
+        def describe(self):
+            return {"method": "scored"}
+
+    r = rectify.RectifiedViews(Scored(), "scored@rect")
+    assert r.threshold_grid == ALIKED_THRESHOLDS and r.floor == ALIKED_FLOOR
