@@ -80,6 +80,12 @@ class FinetuneConfig:
     det_weight: float = 20.0
     keep_weight: float = 20.0
     photometric: bool = True  # brightness/contrast jitter, independently for F and each view
+    # not forgetting (0 / False: the shipped recipe): the view descriptors that the fisheye ones
+    # are pulled to come from the frozen initial network; the student's view descriptors are
+    # kept near the initial network's (1 - cosine); the fisheye score map and descriptors too
+    teacher_views: bool = False
+    desc_keep_weight: float = 0.0
+    fisheye_keep_weight: float = 0.0
     seed: int = 0
     log_every: int = 10
     checkpoint_every: int = 25
@@ -154,7 +160,8 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
     fmap_f, score_f = student.dense(tf)
     fmap_v, score_v = student.dense(tv)
     with torch.no_grad():
-        _, score_v_t = teacher.dense(tv)
+        fmap_v_t, score_v_t = teacher.dense(tv)
+        fmap_f_t, score_f_t = teacher.dense(tf) if cfg.fisheye_keep_weight > 0 else (None, None)
 
     # fisheye valid region at the upsampled resolution
     ys, xs = np.mgrid[0:fh, 0:fw].astype(np.float64)
@@ -165,7 +172,7 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
     fish_kp = detect(score_f.detach(), cfg.fisheye_negatives, 0.0, 2, 4)[0][0]
     fish_kp_orig = down_coords(fish_kp.numpy().astype(np.float64), s)
 
-    desc_losses, npos = [], 0
+    desc_losses, keep_losses, npos = [], [], 0
     target = torch.zeros((fh, fw))
     covered = torch.zeros((fh, fw), dtype=torch.bool)
     for k in range(nv):
@@ -184,6 +191,11 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
         kp_ok = torch.from_numpy(kp[ok]).float()
         x1_up = torch.from_numpy(up_coords(x1[ok], s)).float()
         dv = student.descriptors(fmap_v[k : k + 1], [kp_ok])[0]
+        if cfg.teacher_views or cfg.desc_keep_weight > 0:
+            with torch.no_grad():
+                dv_t = teacher.descriptors(fmap_v_t[k : k + 1], [kp_ok])[0]
+            if cfg.desc_keep_weight > 0:
+                keep_losses.append((1 - (dv * dv_t).sum(-1)).mean())
         # fisheye points: the mapped keypoints first, then distractors far from every keypoint
         x2_neg, nok = fisheye_to_perspective(fish_kp_orig, camera, Kk[k], Hk[k], (vw, vh))
         dist = np.linalg.norm(x2_neg[:, None] - kp[ok][None], axis=-1)
@@ -191,7 +203,7 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
         pts_f = torch.cat([x1_up, fish_kp[torch.from_numpy(far)].float()])
         df = student.descriptors(fmap_f, [pts_f])[0]
         n = len(kp_ok)
-        sim = dv @ df.T / cfg.temperature  # (n, n + distractors)
+        sim = (dv_t if cfg.teacher_views else dv) @ df.T / cfg.temperature  # (n, n + distractors)
         # view keypoints closer than negative_radius to each other are not negatives
         vd = torch.cdist(kp_ok, kp_ok)
         near = (vd < cfg.negative_radius) & ~torch.eye(n, dtype=torch.bool)
@@ -208,13 +220,19 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
     l_keep = ((score_v - score_v_t) ** 2).mean()
     l_desc = torch.stack(desc_losses).mean() if desc_losses else fmap_f.sum() * 0
     loss = cfg.desc_weight * l_desc + cfg.det_weight * l_det + cfg.keep_weight * l_keep
-    return loss, {
-        "loss": loss.item(),
-        "desc": l_desc.item(),
-        "det": l_det.item(),
-        "keep": l_keep.item(),
-        "positives": npos,
-    }
+    parts = {"desc": l_desc.item(), "det": l_det.item(), "keep": l_keep.item()}
+    if cfg.desc_keep_weight > 0 and keep_losses:
+        l_dkeep = torch.stack(keep_losses).mean()
+        loss = loss + cfg.desc_keep_weight * l_dkeep
+        parts["desc_keep"] = l_dkeep.item()
+    if cfg.fisheye_keep_weight > 0:
+        with torch.no_grad():
+            df_t = teacher.descriptors(fmap_f_t, [fish_kp.float()])[0]
+        df_s = student.descriptors(fmap_f, [fish_kp.float()])[0]
+        l_fkeep = ((score_f - score_f_t) ** 2).mean() + (1 - (df_s * df_t).sum(-1)).mean()
+        loss = loss + cfg.fisheye_keep_weight * l_fkeep
+        parts["fisheye_keep"] = l_fkeep.item()
+    return loss, {"loss": loss.item(), **parts, "positives": npos}
 
 
 def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, progress: bool = True) -> Path:
