@@ -1,7 +1,7 @@
-"""`hybrid-train`: train the model, label shards by Homographic Adaptation, print model sizes.
+"""`hybrid-train`: train the model, label shards by Homographic Adaptation, print model sizes, export ONNX.
 
 Only parses arguments and calls ``hybridpoint.train.train``,
-``hybridpoint.adaptation.label_set`` and ``hybridpoint.models.info``. ``hybrid-train
+``hybridpoint.adaptation.label_set``, ``hybridpoint.models.info`` and ``hybridpoint.models.export``. ``hybrid-train
 --shards ...`` (no subcommand) means ``hybrid-train train --shards ...``.
 """
 
@@ -327,6 +327,37 @@ def model_info_cmd(presets, size, as_json):
         click.echo(json.dumps(summaries, indent=2))
     else:
         click.echo("\n".join(format_summary(s) for s in summaries))
+
+
+@cli.command("export", context_settings=CONTEXT)
+@click.option("--onnx", "onnx_path", required=True, type=click.Path(path_type=Path), help="ONNX file to write.")
+@click.option(
+    "--checkpoint",
+    type=click.Path(path_type=Path),
+    help="An aliked-family checkpoint (default: the shipped model, hybridpoint-aliked-n16.pt).",
+)
+@click.option("--height", type=int, help="Fixed input height in pixels (with --width).")
+@click.option("--width", type=int, help="Fixed input width in pixels (with --height).")
+@click.option("--dynamic", is_flag=True, help="Any input height and width (the default without --height/--width).")
+@click.option(
+    "--max-keypoints", type=int, default=1000, show_default=True, help="K: the fixed number of keypoint rows."
+)
+def export_cmd(onnx_path, checkpoint, height, width, dynamic, max_keypoints):
+    """Export the extractor (dense maps, NMS, top-K, refinement, SDDH descriptors) as ONNX.
+
+    The input is the grayscale image in [0, 1], already resized by the inference rule
+    (fisheye images by fisheye_scale); the file's metadata holds that rule. See README.md,
+    "Outside Python: ONNX". Needs pip install 'hybridpoint[onnx]'.
+
+    \b
+    Examples:
+      hybrid-train export --onnx hybridpoint.onnx
+      hybrid-train export --onnx hp-480x640.onnx --height 480 --width 640 --checkpoint runs/ft/calibrated.pt
+    """
+    from ..models.export import check_size, export_onnx
+
+    size = check_size(height, width, dynamic)
+    click.echo(str(export_onnx(onnx_path, checkpoint, size, max_keypoints)))
 
 
 def resume_command(out: Path, command: str) -> str:
