@@ -270,7 +270,7 @@ def calibrate_cmd(checkpoint, shards, out, thresholds, limit, min_correct_vs_sif
       hybrid-train calibrate runs/ft/checkpoint.pt --shards runs/h-val-equi190 --shards runs/h-val-mei \\
           --out runs/ft/calibrated.pt
     """
-    from ..finetune import DEFAULT_THRESHOLDS, calibrate_threshold
+    from ..eval.threshold import DEFAULT_THRESHOLDS, calibrate_threshold
     from ..io import InputError
 
     try:

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from hybridpoint.finetune import FinetuneConfig, InferenceConfig, calibrate_threshold, finetune, step_loss
+from hybridpoint.eval.threshold import calibrate_threshold
+from hybridpoint.finetune import FinetuneConfig, InferenceConfig, finetune, step_loss
 from hybridpoint.geometry.cameras import camera_from_json
 from hybridpoint.geometry.homography import perspective_to_fisheye
 from hybridpoint.io import InputError
