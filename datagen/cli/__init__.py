@@ -1,7 +1,7 @@
 """`hybrid-datagen`: build hybrid fisheye/perspective training data. Only parses and dispatches.
 
 One module per command family beside this one (``cubemap``, ``perspectives``, ``shapes``,
-``kitti360``, ``sets``, ``inspect``), each only parsing options and calling the library
+``kitti360``, ``sets``, ``sheets`` for ``inspect``), each only parsing options and calling the library
 function of ``datagen``; they are imported when their command runs (``COMMANDS``), so
 ``hybrid-datagen --help`` stays fast. Entry points: ``hybrid-datagen`` (``main``) and
 ``python -m datagen.cli`` (``__main__.py``).
@@ -20,7 +20,7 @@ COMMANDS = {
     "pack-pairs": "datagen.cli.perspectives:pack_pairs",
     "merge-index": "datagen.cli.sets:merge_index_cmd",
     "verify": "datagen.cli.sets:verify_cmd",
-    "inspect": "datagen.cli.inspect:inspect_cmd",
+    "inspect": "datagen.cli.sheets:inspect_cmd",
     "kitti360": "datagen.cli.kitti360:kitti360",
     "synthetic-shapes": "datagen.cli.shapes:synthetic_shapes",
 }

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 from helpers import datagen_exit
 
-from datagen.inspect import GAP, PALETTE, hybrid_row
+from datagen.sheets import GAP, PALETTE, hybrid_row
 from hybridpoint.geometry import homography as hg
 from hybridpoint.geometry.cameras import fisheye_like, save_camera
 from hybridpoint.shards import generate_set

@@ -1,4 +1,4 @@
-"""`hybrid-datagen inspect SET --out sheet.png`: parse options, call datagen.inspect."""
+"""`hybrid-datagen inspect SET --out sheet.png`: parse options, call datagen.sheets."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from datagen.inspect import inspect_set
+from datagen.sheets import inspect_set
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
