@@ -31,7 +31,16 @@ from tqdm import tqdm
 from hybridpoint import interrupt
 from hybridpoint.config import to_dict
 from hybridpoint.geometry.cameras import CameraModel, camera_from_dict
-from hybridpoint.io import PNG_MODES, InputError, read_json, write_json_atomic, write_png_atomic, write_text_atomic
+from hybridpoint.io import (
+    PNG_MODES,
+    InputError,
+    is_temp,
+    read_json,
+    remove_temps,
+    write_json_atomic,
+    write_png_atomic,
+    write_text_atomic,
+)
 
 from .atlas import ATLAS_COLS, PAD, atlas_origin, cube_atlas, environment_atlas, equirect_atlas
 from .faces import (
@@ -252,10 +261,10 @@ def _prepare_output(out: Path, camera: CameraModel, cfg: CubemapConfig, root: Pa
     # a run killed before its settings file was written leaves at most an empty images/, this camera's
     # camera.json and temporaries: started afresh (images are only made once both files exist); a
     # camera.json of another camera is not ours to overwrite
-    left = {p.name for p in out.iterdir() if not interrupt.is_temp(p)} if out.is_dir() else set()
+    left = {p.name for p in out.iterdir() if not is_temp(p)} if out.is_dir() else set()
     fresh = (
         left <= {"images", "camera.json"}
-        and all(interrupt.is_temp(p) for p in (out / "images").glob("*"))
+        and all(is_temp(p) for p in (out / "images").glob("*"))
         and ("camera.json" not in left or read_json(out / "camera.json") == cam)
     )
     if not fresh:
@@ -281,7 +290,7 @@ def _prepare_output(out: Path, camera: CameraModel, cfg: CubemapConfig, root: Pa
             )
     (out / "images").mkdir(parents=True, exist_ok=True)
     for d in (out, out / "images"):  # what an interrupted run left
-        interrupt.remove_temps(d)
+        remove_temps(d)
     if not (out / "camera.json").is_file():
         write_json_atomic(out / "camera.json", cam)
     if not (out / SETTINGS_FILE).is_file():
@@ -326,7 +335,7 @@ def cubemap2fisheye(
                     bar.update(len(e))
     except interrupt.Interrupted as e:  # the workers are gone; the temporaries of their images in progress are not
         for d in (out, out / "images"):
-            interrupt.remove_temps(d)
+            remove_temps(d)
         done = sum(1 for _ in (out / "images").glob("*.png"))
         raise e.annotate(where=f"with {done} of {total} images written") from None
     write_sources(out, read_sources(root if root.is_dir() else root.parent))

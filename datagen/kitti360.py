@@ -74,8 +74,16 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridpoint.interrupt import Interrupted, check, deferred, remove_temps
-from hybridpoint.io import InputError, atomic_path, png_size, read_json, write_json_atomic, write_text_atomic
+from hybridpoint.interrupt import Interrupted, check, deferred
+from hybridpoint.io import (
+    InputError,
+    atomic_path,
+    png_size,
+    read_json,
+    remove_temps,
+    write_json_atomic,
+    write_text_atomic,
+)
 
 from .provenance import write_sources
 

@@ -28,8 +28,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .interrupt import Interrupted, check, deferred, remove_temps
-from .io import InputError, sha256_file
+from .interrupt import Interrupted, check, deferred
+from .io import InputError, remove_temps, sha256_file
 
 
 @dataclass

@@ -50,7 +50,7 @@ import numpy as np
 
 from . import interrupt
 from .geometry.warp import down_coords, up_coords, upsample
-from .io import InputError, atomic_path, truncate_metrics, write_json_atomic
+from .io import InputError, atomic_path, remove_temps, truncate_metrics, write_json_atomic
 from .models.checkpoint import CHECKPOINT_FORMAT
 from .models.hybrid_aliked import InferenceConfig
 
@@ -281,7 +281,7 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, pro
         return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
 
     ckpt_path = out_dir / "checkpoint.pt"
-    interrupt.remove_temps(out_dir, ["checkpoint.pt", "metrics.jsonl", "config.json"])  # of a killed run
+    remove_temps(out_dir, ["checkpoint.pt", "metrics.jsonl", "config.json"])  # of a killed run
     start = 0
     if resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)

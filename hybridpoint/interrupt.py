@@ -8,7 +8,7 @@ SIGINT to the terminal's process group. Every command runs under ``handling()``
   KeyboardInterrupt) in the main thread at once: the work in progress is dropped.
   Outputs are written atomically (``hybridpoint.io.atomic_path``: a temporary name,
   renamed when complete, removed when an exception leaves it), so a rerun of the same
-  command resumes from the finished units; ``remove_temps`` clears what a SIGKILL left.
+  command resumes from the finished units; ``hybridpoint.io.remove_temps`` clears what a SIGKILL left.
 - The long loops run inside ``deferred()``: a signal is only recorded (``requested()``)
   and the loop stops at its next unit boundary (``check()``), never inside a lock of a
   worker pool or while a thread writes an image: between samples and while waiting on
@@ -45,13 +45,11 @@ from __future__ import annotations
 
 import contextlib
 import os
-import re
 import shlex
 import signal
 import sys
 import threading
 from collections.abc import Iterator
-from pathlib import Path
 
 SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
@@ -267,37 +265,3 @@ def _kill_pool(pool) -> None:
         with contextlib.suppress(Exception):
             p.kill()
     pool.shutdown(wait=True, cancel_futures=True)
-
-
-# -- what an interrupted run leaves ------------------------------------------------------------
-
-
-def temp_pattern(final: str | os.PathLike) -> re.Pattern:
-    """The names ``hybridpoint.io.atomic_path`` gives the temporaries of ``final``:
-    ``.<stem>.<random>.tmp<suffix>`` (``random`` has no dot, so ``index.json``'s
-    temporaries are told apart from ``index.part-0-of-4.json``'s)."""
-    p = Path(final)
-    return re.compile(rf"^\.{re.escape(p.stem)}\.[^./]+\.tmp{re.escape(p.suffix)}$")
-
-
-def is_temp(path: str | os.PathLike) -> bool:
-    """Whether a file name is one of ``atomic_path``'s temporaries (``.<stem>.<random>.tmp<suffix>``)."""
-    return _TEMP.match(Path(path).name) is not None
-
-
-_TEMP = re.compile(r"^\..+\.[^./]+\.tmp")
-
-
-def remove_temps(folder: str | os.PathLike, finals=None) -> list[Path]:
-    """Remove the temporaries of ``atomic_path`` in ``folder`` (not recursive): of the
-    final names ``finals`` (file names), or all (``.*.tmp*``) when None. Returns them."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        return []
-    pats = None if finals is None else [temp_pattern(f) for f in finals]
-    gone = []
-    for p in folder.glob(".*.tmp*"):
-        if (pats is None and is_temp(p)) or (pats is not None and any(r.match(p.name) for r in pats)):
-            p.unlink(missing_ok=True)
-            gone.append(p)
-    return gone

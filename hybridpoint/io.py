@@ -11,6 +11,7 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -60,6 +61,40 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+# the temporaries' names, made by atomic_path above and parsed here (what an interrupted run leaves)
+
+
+def temp_pattern(final: str | os.PathLike) -> re.Pattern:
+    """The names ``atomic_path`` gives the temporaries of ``final``:
+    ``.<stem>.<random>.tmp<suffix>`` (``random`` has no dot, so ``index.json``'s
+    temporaries are told apart from ``index.part-0-of-4.json``'s)."""
+    p = Path(final)
+    return re.compile(rf"^\.{re.escape(p.stem)}\.[^./]+\.tmp{re.escape(p.suffix)}$")
+
+
+def is_temp(path: str | os.PathLike) -> bool:
+    """Whether a file name is one of ``atomic_path``'s temporaries (``.<stem>.<random>.tmp<suffix>``)."""
+    return _TEMP.match(Path(path).name) is not None
+
+
+_TEMP = re.compile(r"^\..+\.[^./]+\.tmp")
+
+
+def remove_temps(folder: str | os.PathLike, finals=None) -> list[Path]:
+    """Remove the temporaries of ``atomic_path`` in ``folder`` (not recursive): of the
+    final names ``finals`` (file names), or all (``.*.tmp*``) when None. Returns them."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    pats = None if finals is None else [temp_pattern(f) for f in finals]
+    gone = []
+    for p in folder.glob(".*.tmp*"):
+        if (pats is None and is_temp(p)) or (pats is not None and any(r.match(p.name) for r in pats)):
+            p.unlink(missing_ok=True)
+            gone.append(p)
+    return gone
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:

@@ -47,7 +47,7 @@ import torch.nn as nn
 from . import interrupt
 from .augment import AugmentConfig, augment
 from .config import to_dict
-from .io import InputError, truncate_metrics, write_bytes_atomic, write_json_atomic
+from .io import InputError, remove_temps, truncate_metrics, write_bytes_atomic, write_json_atomic
 from .losses import LossConfig
 
 STAGES = ("detector", "joint")
@@ -635,7 +635,7 @@ def _prepare(cfg: TrainConfig, run_dir: Path, resume: bool) -> TrainRun:
     run = TrainRun(cfg, dist_info, device, net, net, opt, sched, run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
     if dist_info.main:  # what a killed run was writing (never loaded: it has no final name)
-        interrupt.remove_temps(run_dir, ["checkpoint.pt", "metrics.jsonl", "config.json"])
+        remove_temps(run_dir, ["checkpoint.pt", "metrics.jsonl", "config.json"])
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path)
         _check_architecture(ckpt_path, ckpt, net, cfg)

@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import to_dict
-from ..interrupt import remove_temps
-from ..io import InputError, atomic_path, write_json_atomic, write_png_atomic, write_text_atomic
+from ..io import InputError, atomic_path, remove_temps, write_json_atomic, write_png_atomic, write_text_atomic
 from . import metrics
 from .matching import build_matcher, check_matcher
 from .methods import Features, Method, MethodConfig, build_method, parse_methods

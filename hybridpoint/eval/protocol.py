@@ -42,8 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import to_dict
-from ..interrupt import remove_temps
-from ..io import InputError, read_json, write_json_atomic, write_text_atomic
+from ..io import InputError, read_json, remove_temps, write_json_atomic, write_text_atomic
 from . import metrics
 from .base import Features, MethodConfig
 from .evaluate import FeatureCache, _group_order, _json_safe, axis_group, chunk_images, view_mapping

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from .. import interrupt
-from ..io import InputError, read_json, sha256_file, write_bytes_atomic
+from ..io import InputError, read_json, remove_temps, sha256_file, write_bytes_atomic
 from .format import (
     FORMAT,
     INDEX,
@@ -232,9 +232,9 @@ def _generate(
         return index
     # temporaries of an interrupted run: the whole folder is this run's, or a slice's own files
     if num_shards == 1:
-        interrupt.remove_temps(out_dir)
+        remove_temps(out_dir)
     else:
-        interrupt.remove_temps(out_dir, [shard_name(i) for i in mine] + [part_name(shard_index, num_shards)])
+        remove_temps(out_dir, [shard_name(i) for i in mine] + [part_name(shard_index, num_shards)])
 
     entries: dict[int, dict] = {}
     todo = []
@@ -254,7 +254,7 @@ def _generate(
         e.annotate(where=f"with {written} of {len(mine)} shards written")
         raise
     finally:  # a pool stopped mid-shard (its workers are gone by now) leaves their temporaries
-        interrupt.remove_temps(out_dir, [shard_name(j[2]) for j in todo if j[2] not in entries])
+        remove_temps(out_dir, [shard_name(j[2]) for j in todo if j[2] not in entries])
 
     part = [entries[i] for i in mine]
     if num_shards == 1:
@@ -373,7 +373,7 @@ def merge_index(set_dir: str | os.PathLike, card_writer: CardWriter | None = Non
                 f"{path}: sha256 differs from its partial index (corrupt); delete it and rerun slice {i % n_slices}"
             )
         entries.append({"name": name, "count": e["count"], "bytes": e["bytes"], "sha256": e["sha256"]})
-    interrupt.remove_temps(set_dir)  # of an interrupted merge (index.json's, the card's); every slice is done
+    remove_temps(set_dir)  # of an interrupted merge (index.json's, the card's); every slice is done
     index = new_index(first["kind"], entries, first["config"])
     _finish_set(set_dir, index, card_writer, first.get("card_facts"))
     return index

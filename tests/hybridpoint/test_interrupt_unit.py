@@ -14,7 +14,7 @@ import sys
 import pytest
 
 from hybridpoint import interrupt
-from hybridpoint.io import atomic_path
+from hybridpoint.io import atomic_path, is_temp, remove_temps, temp_pattern
 
 
 @pytest.fixture(autouse=True)
@@ -41,14 +41,14 @@ def test_temp_names_of_real_atomic_writes_are_told_apart(tmp_path):
     names = ["index.json", "index.part-0-of-4.json", "shard-00001.h5", "shard-00010.h5", "DATACARD.md"]
     temps = {n: _temporary_of(tmp_path, n) for n in names}
     for n, t in temps.items():
-        assert interrupt.is_temp(t) and not interrupt.is_temp(n)
-        matches = {m for m in names if interrupt.temp_pattern(m).match(t)}
+        assert is_temp(t) and not is_temp(n)
+        matches = {m for m in names if temp_pattern(m).match(t)}
         assert matches == {n}, (t, matches)
-    gone = interrupt.remove_temps(tmp_path, ["index.json", "shard-00001.h5"])
+    gone = remove_temps(tmp_path, ["index.json", "shard-00001.h5"])
     assert sorted(p.name for p in gone) == sorted([temps["index.json"], temps["shard-00001.h5"]])
     left = sorted(p.name for p in tmp_path.iterdir())
     assert left == sorted([*names, temps["index.part-0-of-4.json"], temps["shard-00010.h5"], temps["DATACARD.md"]])
-    interrupt.remove_temps(tmp_path)
+    remove_temps(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names)
 
 
