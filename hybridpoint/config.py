@@ -5,7 +5,7 @@ only home of its defaults. Every command builds it the same way, ``resolve``:
 
 1. the dataclass defaults (or a resumed run's saved config.json),
 2. then ``--config FILE`` (TOML or JSON; unknown keys are an error naming the file),
-3. then only the flags the user gave (``hybridpoint.cli.common.config_option`` and
+3. then only the flags the user gave (``hybridpoint.clikit.config_option`` and
    ``given_flags``: a flag left at its default never overrides the file),
 4. then ``validate``: the config's own ``validate()`` method (and those of the configs
    nested in it), the one place its values are checked.

@@ -2,7 +2,7 @@
 
 A cluster preempts a job with SIGTERM (and SIGKILL after a grace period); Ctrl-C sends
 SIGINT to the terminal's process group. Every command runs under ``handling()``
-(``hybridpoint.cli.common.run_cli`` does it), which gives both signals one behaviour:
+(``hybridpoint.clikit.run_cli`` does it), which gives both signals one behaviour:
 
 - Outside a ``deferred()`` block they raise ``Interrupted`` (a BaseException, like
   KeyboardInterrupt) in the main thread at once: the work in progress is dropped.

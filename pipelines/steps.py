@@ -5,7 +5,7 @@ run's final checkpoint, a fisheye folder's manifest), so an interrupted pipeline
 resumes where it stopped. Every command is printed as a user would type it, so a
 recipe doubles as documentation of the command line.
 
-A pipeline runs under ``cli`` (``hybridpoint.cli.common.run_cli``): SIGTERM or SIGINT
+A pipeline runs under ``cli`` (``hybridpoint.clikit.run_cli``): SIGTERM or SIGINT
 to the pipeline is passed on to the step's command, which stops cleanly (its own resume
 line is left out); the pipeline waits for it, prints one line ``pipeline: stopped by
 SIGTERM in '<step>'; resume with: python -m pipelines.<name> ...`` and exits 143 / 130.
@@ -50,7 +50,7 @@ def torchrun(nproc: int) -> list[str]:
 def cli(command) -> None:
     """Run a pipeline's click command: errors and stops as every command of the project
     reports them (see the module docstring)."""
-    from hybridpoint.cli.common import run_cli
+    from hybridpoint.clikit import run_cli
 
     run_cli(command, "pipeline", resume=pipeline_command())
 

@@ -109,10 +109,14 @@ def test_cube_map_code_imports_downward_from_faces():
 @pytest.mark.parametrize("root", ["datagen", "hybridpoint"])
 def test_library_modules_never_import_a_cli_module(root):
     g = graph(root)
+
+    def is_cli(name: str) -> bool:  # a module of a cli package (hybridpoint.clikit is not one)
+        return "cli" in name.split(".")
+
     for m, deps in g.items():
-        if ".cli" in m:
+        if is_cli(m):
             continue
-        assert not [d for d in deps if ".cli" in d], f"{m} imports {sorted(d for d in deps if '.cli' in d)}"
+        assert not [d for d in deps if is_cli(d)], f"{m} imports {sorted(d for d in deps if is_cli(d))}"
     # the other direction: hybridpoint.train does not import hybridpoint.cli.train at any depth
     if root == "hybridpoint":
         assert not any(i.startswith("hybridpoint.cli") for i in imports(REPO / "hybridpoint" / "train.py"))
@@ -133,3 +137,18 @@ def test_python_m_datagen_cli_runs_the_group():
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "--help"], cwd=REPO, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "cubemap2fisheye" in r.stdout and "synthetic-shapes" in r.stdout
+
+
+def test_the_cli_kit_is_on_the_ground_floor():
+    """hybridpoint.clikit imports only io, config and interrupt of the project, so datagen's CLI uses it
+    without standing above the training CLIs: no datagen module imports hybridpoint.cli."""
+    g = graph("hybridpoint")
+    assert {d for d in g["hybridpoint.clikit"] if d.startswith("hybridpoint.")} <= {
+        "hybridpoint.io",
+        "hybridpoint.config",
+        "hybridpoint.interrupt",
+    }
+    dg = graph("datagen")
+    assert "datagen.cli.cubemap" in dg
+    for m, deps in dg.items():
+        assert not [d for d in deps if d.startswith("hybridpoint.cli")], m

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import click
 
-from hybridpoint.cli.common import LazyGroup, run_cli
+from hybridpoint.clikit import LazyGroup, run_cli
 
 COMMANDS = {
     "cubemap2fisheye": "datagen.cli.cubemap:cubemap2fisheye",

@@ -10,7 +10,7 @@ import click
 
 from datagen.cubemap import LAYOUTS, CubemapConfig
 from datagen.cubemap import cubemap2fisheye as run
-from hybridpoint.cli.common import config_option, given_flags, parse_size, show_value
+from hybridpoint.clikit import config_option, given_flags, parse_size, show_value
 from hybridpoint.config import resolve
 from hybridpoint.io import InputError
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import click
 
 from datagen.kitti360 import Kitti360Config, report_lines, subsample_kitti360
-from hybridpoint.cli.common import config_option, given_flags
+from hybridpoint.clikit import config_option, given_flags
 from hybridpoint.config import resolve
 
 CFG = Kitti360Config

@@ -17,7 +17,7 @@ from datagen.perspectives import (
     make_images_set,
     make_pairs_set,
 )
-from hybridpoint.cli.common import config_option, format_size, given_flags, parse_size
+from hybridpoint.clikit import config_option, format_size, given_flags, parse_size
 from hybridpoint.config import resolve
 
 from .common import command_line, report, set_options

@@ -9,7 +9,7 @@ from __future__ import annotations
 import click
 
 from datagen.shapes import ShapesConfig, make_shapes_set
-from hybridpoint.cli.common import config_option, format_size, given_flags, parse_size
+from hybridpoint.clikit import config_option, format_size, given_flags, parse_size
 from hybridpoint.config import resolve
 from hybridpoint.io import InputError
 

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import click
 
+from ..clikit import config_option, given_flags, run_cli
 from ..eval.methods import methods_help
-from .common import config_option, given_flags, run_cli
 
 EVAL = "hybridpoint.eval.evaluate:EvalConfig"  # the one home of the defaults (imported for --help only)
 

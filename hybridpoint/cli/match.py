@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import click
 
+from ..clikit import run_cli
 from ..io import InputError
-from .common import run_cli
 
 # the limits of --fisheye-scale and --detection-threshold (checked before any model is loaded)
 MAX_FISHEYE_SCALE = 8.0

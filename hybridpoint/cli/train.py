@@ -15,7 +15,7 @@ from pathlib import Path
 
 import click
 
-from .common import LazyGroup, config_option, given_flags, run_cli
+from ..clikit import LazyGroup, config_option, given_flags, run_cli
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 

@@ -1,4 +1,7 @@
-"""Shared CLI plumbing: lazy subcommands, the one-line error contract, config options.
+"""The CLI kit that every command uses (``hybrid-datagen``, ``hybrid-train``, ``hybrid-eval``,
+``hybrid-match``, the pipelines): lazy subcommands, the one-line error contract, config
+options. It stands on the ground floor (it imports only ``io``, ``config``, ``interrupt`` and click), so
+``datagen/cli`` uses it without standing above the training CLIs.
 
 Commands raise :class:`hybridpoint.io.InputError` for bad input; ``run_cli`` prints
 ``<prog>: error: <message>`` on one line and exits 2 (click's own usage errors also
@@ -28,8 +31,9 @@ from typing import Any
 import click
 from click.core import ParameterSource
 
-from .. import interrupt
-from ..io import InputError, os_error_line
+from . import interrupt
+from .config import default_of, nested
+from .io import InputError, os_error_line
 
 
 class LazyGroup(click.Group):
@@ -129,8 +133,6 @@ class ConfigOption(click.Option):
         extra = super().get_help_extra(ctx)
         if self.required:
             return extra
-        from ..config import default_of
-
         value = default_of(self.config_class(), self.key)
         if self.custom_show is not None:
             text = self.custom_show(value)
@@ -159,8 +161,6 @@ def given_flags(ctx: click.Context | None = None, **plain: str) -> dict:
     of config keys: the last layer of ``hybridpoint.config.resolve``. ``plain`` maps the
     names of plain click options to config keys, for options not declared with
     ``config_option``."""
-    from ..config import nested
-
     ctx = ctx or click.get_current_context()
     flat: dict = {}
     for param in ctx.command.params:
