@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from hybridpoint.geometry.cameras import CameraModel, camera_from_dict, camera_from_json, load_camera
-from hybridpoint.geometry.homography import HomographyConfig, difficulty_group, sample_view_table, view_axis_angle_deg
+from hybridpoint.geometry.homography import HomographyConfig, sample_view_table
+from hybridpoint.geometry.mapping import difficulty_group, view_axis_angle_deg
 from hybridpoint.io import InputError, check_file, image_size, read_image
 
 from .provenance import card_facts

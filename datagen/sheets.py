@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridpoint.geometry.cameras import camera_from_json
-from hybridpoint.geometry.homography import perspective_to_fisheye
+from hybridpoint.geometry.mapping import perspective_to_fisheye
 from hybridpoint.io import InputError, write_png_atomic
 
 # distinct RGB colours for the views (matplotlib's tab10)

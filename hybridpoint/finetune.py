@@ -129,7 +129,7 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
     import torch.nn.functional as F
 
     from .geometry.cameras import camera_from_json
-    from .geometry.homography import fisheye_to_perspective, perspective_to_fisheye
+    from .geometry.mapping import fisheye_to_perspective, perspective_to_fisheye
     from .models.aliked import detect
 
     s = cfg.inference.fisheye_scale

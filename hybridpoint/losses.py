@@ -17,7 +17,7 @@ L(I) is the mean over the valid cells. L_det = L(I) + mean over the K views of L
 
 Descriptor (eq. descriptor): for view k, D_k are the fisheye cells whose centroid
 maps inside perspective view k through the hybrid homography, x2 ~ K H r with
-r = camera.unproject(centroid) (:func:`hybridpoint.geometry.homography.fisheye_to_perspective`):
+r = camera.unproject(centroid) (:func:`hybridpoint.geometry.mapping.fisheye_to_perspective`):
 the ray must be valid, in front of the perspective camera (third coordinate of K H r > 0),
 and x2 inside [-0.5, w'-0.5] x [-0.5, h'-0.5].
 The positive is the perspective cell containing x2: column floor((x2 + 0.5) / 8),
@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from .geometry.cameras import CameraModel
-from .geometry.homography import fisheye_to_perspective
+from .geometry.mapping import fisheye_to_perspective
 from .io import InputError
 
 CELL = 8

@@ -48,7 +48,7 @@ class EvalConfig:
 
 def view_mapping(camera, K, H, size):
     """The ground-truth mappings of one view (see metrics.py): (to_perspective, to_fisheye)."""
-    from ..geometry.homography import fisheye_to_perspective, perspective_to_fisheye
+    from ..geometry.mapping import fisheye_to_perspective, perspective_to_fisheye
 
     def to_perspective(x):
         return fisheye_to_perspective(x, camera, K, H, size)
@@ -72,7 +72,7 @@ def axis_group(K, H, edges) -> str | None:
     """
     if not edges:
         return None
-    from ..geometry.homography import difficulty_group, view_axis_angle_deg
+    from ..geometry.mapping import difficulty_group, view_axis_angle_deg
 
     return difficulty_group(float(view_axis_angle_deg(K, H)), edges, prefix="view")
 

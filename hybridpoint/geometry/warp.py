@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 from .cameras import CameraModel
-from .homography import perspective_to_fisheye, support_mask, taps_valid
+from .mapping import perspective_to_fisheye
+from .validity import support_mask, taps_valid
 
 
 def view_grid(size) -> np.ndarray:

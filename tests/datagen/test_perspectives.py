@@ -15,6 +15,7 @@ import pytest
 from datagen.cli import main
 from datagen.cubemap import convert, cube_environment, rotation_from_ypr
 from hybridpoint.geometry import homography as hg
+from hybridpoint.geometry import mapping as mp
 from hybridpoint.geometry.cameras import CameraModel, Pinhole, camera_from_json, fisheye_like, normalize, save_camera
 from hybridpoint.geometry.warp import render_perspective
 from hybridpoint.shards import ShardSet, merge_index, verify_set
@@ -116,7 +117,7 @@ def test_sample_perspectives_end_to_end(hybrid_set, fisheye_dir):
             assert np.abs(views[k].astype(int) - want).max() <= 1
             r0 = np.linalg.solve(Ks[k] @ Hs[k], [Ks[k][0, 2], Ks[k][1, 2], 1.0])
             angles.append(math.degrees(math.acos(r0[2] / np.linalg.norm(r0))))
-        assert smp["source/group"] == hg.difficulty_group(max(angles))
+        assert smp["source/group"] == mp.difficulty_group(max(angles))
 
 
 def test_workers_slices_and_resume_give_the_same_bytes(hybrid_set, fisheye_dir, tmp_path):

@@ -13,7 +13,7 @@ import torch
 from hybridpoint.eval.threshold import calibrate_threshold
 from hybridpoint.finetune import FinetuneConfig, InferenceConfig, finetune, step_loss
 from hybridpoint.geometry.cameras import camera_from_json
-from hybridpoint.geometry.homography import perspective_to_fisheye
+from hybridpoint.geometry.mapping import perspective_to_fisheye
 from hybridpoint.io import InputError
 from hybridpoint.models import HybridPoint
 from hybridpoint.models.aliked import AlikedNet

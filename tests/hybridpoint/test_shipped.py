@@ -15,7 +15,7 @@ from conftest import REPO
 from hybridpoint.eval.matching import mutual_nearest_neighbours
 from hybridpoint.eval.methods import MethodConfig, OpenCVMethod
 from hybridpoint.geometry.cameras import camera_from_json
-from hybridpoint.geometry.homography import fisheye_to_perspective
+from hybridpoint.geometry.mapping import fisheye_to_perspective
 from hybridpoint.models import HybridPoint, shipped_checkpoint
 from hybridpoint.models.hybrid_aliked import HybridAliked
 

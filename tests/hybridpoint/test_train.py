@@ -10,7 +10,8 @@ import torch
 
 from hybridpoint.config import merge
 from hybridpoint.geometry.cameras import Equidistant
-from hybridpoint.geometry.homography import HomographyConfig, fisheye_to_perspective, sample_view
+from hybridpoint.geometry.homography import HomographyConfig, sample_view
+from hybridpoint.geometry.mapping import fisheye_to_perspective
 from hybridpoint.geometry.warp import render_perspective
 from hybridpoint.io import InputError
 from hybridpoint.labels import pad_keypoints, write_labels

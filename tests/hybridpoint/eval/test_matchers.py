@@ -20,7 +20,7 @@ from helpers import datagen_exit
 
 from hybridpoint.eval import matching
 from hybridpoint.geometry.cameras import camera_from_json
-from hybridpoint.geometry.homography import fisheye_to_perspective
+from hybridpoint.geometry.mapping import fisheye_to_perspective
 from hybridpoint.io import InputError
 
 EX = REPO / "data" / "examples"

@@ -20,14 +20,8 @@ from hybridpoint.eval.rotation import (
     view_rotation,
 )
 from hybridpoint.geometry.cameras import fisheye_like
-from hybridpoint.geometry.homography import (
-    PRESETS,
-    HomographyConfig,
-    fisheye_to_perspective,
-    perspective_K,
-    sample_homography,
-    sample_view,
-)
+from hybridpoint.geometry.homography import PRESETS, HomographyConfig, perspective_K, sample_homography, sample_view
+from hybridpoint.geometry.mapping import fisheye_to_perspective
 
 
 def axis_angle(axis, deg):

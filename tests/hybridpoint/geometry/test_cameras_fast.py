@@ -18,6 +18,8 @@ import pytest
 from helpers import synthetic_cameras  # tests/helpers.py
 
 from hybridpoint.geometry import homography as hg
+from hybridpoint.geometry import mapping as mp
+from hybridpoint.geometry import validity as va
 from hybridpoint.geometry.cameras import (
     FISHEYE_DEFAULTS,
     MODELS,
@@ -66,19 +68,19 @@ def ref_project(cam, rays):
 
 def ref_perspective_rays(x2, K, H):
     M = np.linalg.inv(np.asarray(K, dtype=np.float64) @ np.asarray(H, dtype=np.float64))
-    r = hg._homogeneous(x2) @ M.T
+    r = mp._homogeneous(x2) @ M.T
     return r / np.linalg.norm(r, axis=-1, keepdims=True)
 
 
 def ref_view_table(camera, K, H, size, step):
     w, h = size
     M = np.linalg.inv(np.asarray(K, dtype=np.float64) @ np.asarray(H, dtype=np.float64))
-    rays = hg._node_grid(int(w), int(h), int(step)) @ M.T
+    rays = va._node_grid(int(w), int(h), int(step)) @ M.T
     x1, ok = ref_project(camera, rays)
     g = np.where(ok[..., None], x1, np.nan).astype(np.float32)
     if step == 1:
         return g
-    return hg._interleave_phases(hg._interleave_phases(g, step, w, axis=1), step, h, axis=0)
+    return va._interleave_phases(va._interleave_phases(g, step, w, axis=1), step, h, axis=0)
 
 
 def same_bits(a, b) -> bool:
@@ -184,17 +186,17 @@ def test_view_tables_are_the_plain_formula(cams):
     """Views of every camera as sample_view_table draws them (accepted or not), steps 1 and 4."""
     cfg = hg.HomographyConfig(size=(48, 40))
     rng = np.random.default_rng(4)
-    probe = hg._probe_points(tuple(cfg.size))
+    probe = va._probe_points(tuple(cfg.size))
     for cname, cam in cams.items():
         for i in range(12):
             K = hg.perspective_K(cfg.fov_deg[0] + (cfg.fov_deg[1] - cfg.fov_deg[0]) * rng.random(), cfg.size)
-            H = hg.orient_homography(K, hg.sample_homography(rng, cfg)[0])
-            assert same_bits(hg.perspective_rays(probe, K, H), ref_perspective_rays(probe, K, H)), cname
-            x1, ok = hg.perspective_to_fisheye(probe, cam, K, H)
+            H = va.orient_homography(K, hg.sample_homography(rng, cfg)[0])
+            assert same_bits(mp.perspective_rays(probe, K, H), ref_perspective_rays(probe, K, H)), cname
+            x1, ok = mp.perspective_to_fisheye(probe, cam, K, H)
             rx1, rok = ref_project(cam, ref_perspective_rays(probe, K, H))
             assert same_bits(x1, rx1) and same_bits(ok, rok), cname
             for step in (1, 4) if i < 3 else (4,):
-                assert same_bits(hg.view_table(cam, K, H, cfg.size, step), ref_view_table(cam, K, H, cfg.size, step)), (
+                assert same_bits(va.view_table(cam, K, H, cfg.size, step), ref_view_table(cam, K, H, cfg.size, step)), (
                     cname,
                     i,
                     step,
@@ -212,9 +214,9 @@ def test_sampled_views_of_the_datagen_camera():
 
 def ref_sample_view_table(rng, camera, cfg):
     """sample_view_table as it was: perspective_to_fisheye on the probe points, then view_table."""
-    probe = hg._probe_points(tuple(cfg.size))
-    cells = hg._cell_mask(camera, float(cfg.margin_px))
-    rounded = hg._rounded_cell_mask(camera, float(cfg.margin_px))
+    probe = va._probe_points(tuple(cfg.size))
+    cells = va._cell_mask(camera, float(cfg.margin_px))
+    rounded = va._rounded_cell_mask(camera, float(cfg.margin_px))
     for _ in range(cfg.max_tries):
         fov = cfg.fov_deg[0] + (cfg.fov_deg[1] - cfg.fov_deg[0]) * rng.random()
         K = hg.perspective_K(fov, cfg.size)
@@ -223,12 +225,12 @@ def ref_sample_view_table(rng, camera, cfg):
         H = hg.compose_homography(params)
         if abs(np.linalg.det(H)) < 1e-12:
             continue
-        H = hg.orient_homography(K, H)
+        H = va.orient_homography(K, H)
         x1, ok = ref_project(camera, ref_perspective_rays(probe, K, H))
-        if not (ok.all() and hg._cells_valid(x1, cells).all()):
+        if not (ok.all() and va._cells_valid(x1, cells).all()):
             continue
         x1 = ref_view_table(camera, K, H, cfg.size, cfg.table_step)
-        if hg.table_valid(x1, rounded):
+        if va.table_valid(x1, rounded):
             return K, H, params, x1
     return None
 

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from hybridpoint.geometry import homography as hg
+from hybridpoint.geometry import mapping as mp
+from hybridpoint.geometry import validity as va
 from hybridpoint.geometry.cameras import Equidistant, Pinhole, fisheye_like, load_camera
 from hybridpoint.io import InputError
 
@@ -58,11 +60,11 @@ def test_axis_angle_closed_form():
     K = hg.perspective_K(90.0, (64, 48))
     for tx, ty in [(0, 0), (1, 0), (0.5, -0.5), (-2, 1)]:
         H = hg.compose_homography([0, 1, 1, 0, 0, 0, 0, tx, ty])
-        assert hg.view_axis_angle_deg(K, H) == pytest.approx(math.degrees(math.atan(math.hypot(tx, ty))), abs=1e-9)
+        assert mp.view_axis_angle_deg(K, H) == pytest.approx(math.degrees(math.atan(math.hypot(tx, ty))), abs=1e-9)
     # a rotated pinhole camera looks theta off the axis
-    assert hg.view_axis_angle_deg(K, rot_y(70.0)) == pytest.approx(70.0, abs=1e-9)
-    assert hg.view_axis_angle_deg(K, rot_y(-120.0)) == pytest.approx(120.0, abs=1e-9)
-    assert [hg.difficulty_group(v) for v in (0, 29.9, 30, 59.9, 60, 95)] == [
+    assert mp.view_axis_angle_deg(K, rot_y(70.0)) == pytest.approx(70.0, abs=1e-9)
+    assert mp.view_axis_angle_deg(K, rot_y(-120.0)) == pytest.approx(120.0, abs=1e-9)
+    assert [mp.difficulty_group(v) for v in (0, 29.9, 30, 59.9, 60, 95)] == [
         "axis<30",
         "axis<30",
         "axis 30-60",
@@ -78,7 +80,7 @@ def test_identity_view_is_the_pinhole_projection():
     K = hg.perspective_K(90.0, (64, 64))
     rng = np.random.default_rng(0)
     x1 = rng.uniform(20, 180, (200, 2))
-    x2, ok = hg.fisheye_to_perspective(x1, cam, K, np.eye(3), (64, 64))
+    x2, ok = mp.fisheye_to_perspective(x1, cam, K, np.eye(3), (64, 64))
     rays, _ = cam.unproject(x1)
     front = rays[:, 2] > 0
     want = (rays[:, :2] / rays[:, 2:]) * K[0, 0] + K[:2, 2]
@@ -95,7 +97,7 @@ def test_rays_behind_the_view_are_invalid():
     x1 = np.array([[99.5, 2.0], [99.5, 99.5]])
     rays, ok1 = cam.unproject(x1)
     assert ok1.all() and rays[0, 2] < 0 < rays[1, 2]
-    _, ok = hg.fisheye_to_perspective(x1, cam, K, np.eye(3), (10**6, 10**6))
+    _, ok = mp.fisheye_to_perspective(x1, cam, K, np.eye(3), (10**6, 10**6))
     assert ok.tolist() == [False, True]
 
 
@@ -122,13 +124,13 @@ def test_forward_and_backward_are_inverse(name, shared_dir):
     for _ in range(3):
         K, H, _ = hg.sample_view(rng, cam, cfg)
         x2 = rng.uniform([-0.5, -0.5], [47.5, 39.5], (300, 2))
-        x1, ok = hg.perspective_to_fisheye(x2, cam, K, H)
+        x1, ok = mp.perspective_to_fisheye(x2, cam, K, H)
         assert ok.all()
-        back, ok2 = hg.fisheye_to_perspective(x1, cam, K, H, cfg.size)
+        back, ok2 = mp.fisheye_to_perspective(x1, cam, K, H, cfg.size)
         np.testing.assert_allclose(back[ok2], x2[ok2], atol=tol)
         assert ok2.mean() > 0.97  # only points on the very border may round outside
         # and the other way round, from fisheye pixels inside the view's footprint
-        again, ok3 = hg.perspective_to_fisheye(back, cam, K, H)
+        again, ok3 = mp.perspective_to_fisheye(back, cam, K, H)
         np.testing.assert_allclose(again[ok3], x1[ok3], atol=tol)
 
 
@@ -137,10 +139,10 @@ def test_sign_convention_rays_point_along():
     # rays at 100 degrees (the sign of H matters: -H would give rays at 80 degrees behind)
     K = hg.perspective_K(40.0, (32, 32))
     H = rot_y(-100.0)  # x2 ~ K R r with R = R_persp_from_fisheye
-    r = hg.perspective_rays(np.array([[15.5, 15.5]]), K, H)[0]
+    r = mp.perspective_rays(np.array([[15.5, 15.5]]), K, H)[0]
     assert math.degrees(math.acos(r[2])) == pytest.approx(100.0, abs=1e-9)
     assert r[0] > 0  # the camera R_persp_from_fisheye = R_y(-100) is turned towards +x
-    np.testing.assert_allclose(hg.orient_homography(K, -H), -H)  # -H: centre ray has z > 0 -> kept
+    np.testing.assert_allclose(va.orient_homography(K, -H), -H)  # -H: centre ray has z > 0 -> kept
     q = H @ r
     assert q[2] > 0
 
@@ -219,7 +221,7 @@ def test_default_ranges_reach_far_off_axis():
     cam = fisheye_like("equidistant", 160, 185.0)
     rng = np.random.default_rng(2)
     cfg = hg.HomographyConfig(size=(32, 32))
-    groups = {hg.difficulty_group(float(hg.view_axis_angle_deg(*hg.sample_view(rng, cam, cfg)[:2]))) for _ in range(60)}
+    groups = {mp.difficulty_group(float(mp.view_axis_angle_deg(*hg.sample_view(rng, cam, cfg)[:2]))) for _ in range(60)}
     assert groups == {"axis<30", "axis 30-60", "axis>60"}
 
 
@@ -238,14 +240,14 @@ def test_interpolated_table_matches_exact_projection(shared_dir):
         for _ in range(3):
             K, H, _, table = hg.sample_view_table(rng, cam, cfg)
             xs, ys = np.meshgrid(np.arange(120.0), np.arange(100.0))
-            exact, ok = hg.perspective_to_fisheye(np.stack([xs, ys], -1), cam, K, H)
+            exact, ok = mp.perspective_to_fisheye(np.stack([xs, ys], -1), cam, K, H)
             assert ok.all()
             assert np.abs(table - exact).max() < 1e-2, name  # cv2.remap itself quantises to 1/32 px
     # a node outside the valid region invalidates the pixels whose kernel uses it
     cam = fisheye_like("equidistant", 200, 185.0)
     K = hg.perspective_K(60.0, (64, 64))
-    table = hg.view_table(cam, K, rot_y(-80.0), (64, 64), step=4)
-    exact = hg.view_table(cam, K, rot_y(-80.0), (64, 64), step=1)
+    table = va.view_table(cam, K, rot_y(-80.0), (64, 64), step=4)
+    exact = va.view_table(cam, K, rot_y(-80.0), (64, 64), step=1)
     bad = np.isnan(table[..., 0])
     assert bad.any() and np.isnan(exact[..., 0]).any()
     ebad = np.isnan(exact[..., 0])
@@ -258,8 +260,8 @@ def test_table_check_is_sound_against_the_four_tap_rule():
     # table_valid (one nearest-neighbour cv2.remap of a mask) against a brute-force check
     # of the four bilinear taps of every entry: it may be stricter, never looser
     cam = fisheye_like("equidistant", 60, 185.0)
-    support = hg.support_mask(cam, 1.0)
-    rounded = hg._rounded_cell_mask(cam, 1.0)
+    support = va.support_mask(cam, 1.0)
+    rounded = va._rounded_cell_mask(cam, 1.0)
     rng = np.random.default_rng(4)
     accepted = 0
     for _ in range(300):
@@ -270,19 +272,19 @@ def test_table_check_is_sound_against_the_four_tap_rule():
         x = table.astype(np.float64)
         ok = np.ones(table.shape[:2], bool)
         inside = (x[..., 0] >= -0.5) & (x[..., 0] <= 59.5) & (x[..., 1] >= -0.5) & (x[..., 1] <= 59.5)
-        exact = bool((inside & hg.taps_valid(x, ok, support)).all())
-        got = hg.table_valid(table, rounded)
+        exact = bool((inside & va.taps_valid(x, ok, support)).all())
+        got = va.table_valid(table, rounded)
         assert not (got and not exact)
         accepted += got
         # one pixel 1.5 px beyond the valid region, or NaN, is refused
         if got:
             bad = table.copy()
             bad[2, 3] = np.nan
-            assert not hg.table_valid(bad, rounded)
+            assert not va.table_valid(bad, rounded)
     assert accepted > 20  # the check is not vacuous
     # entries well inside (1 px from every invalid tap) are accepted
-    inner = np.argwhere(hg.support_mask(cam, 3.0))[:, ::-1].astype(np.float32)
-    assert hg.table_valid(inner[None] + np.float32(0.3), rounded)
+    inner = np.argwhere(va.support_mask(cam, 3.0))[:, ::-1].astype(np.float32)
+    assert va.table_valid(inner[None] + np.float32(0.3), rounded)
 
 
 def _interleave_reference(g, step, n, axis):
@@ -292,7 +294,7 @@ def _interleave_reference(g, step, n, axis):
     q = -(-n // step)
     one = np.ones((1, 1), np.float32)
     out = np.empty((g.shape[0], q, step) + g.shape[2:] if axis == 1 else (q, step) + g.shape[1:], np.float32)
-    for p, w in enumerate(hg._phase_weights(step)):
+    for p, w in enumerate(va._phase_weights(step)):
         k = np.array(w, np.float32)[None]
         if axis == 1:
             out[:, :, p] = cv2.sepFilter2D(g, cv2.CV_32F, k, one, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)[:, :q]
@@ -314,6 +316,6 @@ def test_table_interpolation_is_bit_exact(step):
             g = (rng.normal(size=shape) * 100).astype(np.float32)
             g[rng.random(shape) < 0.02] = np.nan
             want = _interleave_reference(_interleave_reference(g, step, w, 1), step, h, 0)
-            got = hg._interleave_phases(hg._interleave_phases(g, step, w, 1), step, h, 0)
+            got = va._interleave_phases(va._interleave_phases(g, step, w, 1), step, h, 0)
             assert got.shape == want.shape and got.dtype == np.float32
             assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
