@@ -50,8 +50,8 @@ import numpy as np
 
 from . import interrupt
 from .geometry.warp import down_coords, up_coords, upsample
-from .io import InputError, atomic_path, remove_temps, truncate_metrics, write_json_atomic
-from .models.checkpoint import CHECKPOINT_FORMAT
+from .io import InputError, remove_temps, truncate_metrics, write_json_atomic
+from .models.checkpoint import CHECKPOINT_FORMAT, save_checkpoint
 from .models.hybrid_aliked import InferenceConfig
 
 
@@ -298,8 +298,9 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, pro
 
     def save(done: int) -> None:
         model = HybridAliked(student, cfg.inference)
-        with atomic_path(ckpt_path) as tmp:
-            torch.save({**model.checkpoint_dict(recipe=to_dict(cfg)), "optimizer": opt.state_dict(), "step": done}, tmp)
+        save_checkpoint(
+            {**model.checkpoint_dict(recipe=to_dict(cfg)), "optimizer": opt.state_dict(), "step": done}, ckpt_path
+        )
 
     # a SIGTERM / SIGINT ends the step in progress; the step is logged and checkpointed, then the run stops
     with interrupt.deferred(), contextlib.closing(log), contextlib.closing(bar):

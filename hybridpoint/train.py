@@ -30,7 +30,6 @@ other way round).
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import math
 import os
@@ -47,7 +46,7 @@ import torch.nn as nn
 from . import interrupt
 from .augment import AugmentConfig, augment
 from .config import to_dict
-from .io import InputError, remove_temps, truncate_metrics, write_bytes_atomic, write_json_atomic
+from .io import InputError, remove_temps, truncate_metrics, write_json_atomic
 from .losses import LossConfig
 
 STAGES = ("detector", "joint")
@@ -524,6 +523,7 @@ def save_checkpoint(path: Path, net, opt, sched, step: int, cfg: TrainConfig, po
     ``model_config``, ``model``) plus the training state: ``optimizer``, ``scheduler``,
     ``step``, ``rng``, ``config`` and ``data_position``.
     """
+    from .models.checkpoint import save_checkpoint
     from .models.inference import checkpoint_dict
 
     state = checkpoint_dict(
@@ -536,9 +536,7 @@ def save_checkpoint(path: Path, net, opt, sched, step: int, cfg: TrainConfig, po
         # the sampler's order is a function of (seed, rank, epoch): the position is the data state
         data_position={"step": step, "epoch": position[0], "batch": position[1]},
     )
-    buf = io.BytesIO()
-    torch.save(state, buf)  # in memory first: a full disk then fails as a plain OSError naming the file
-    write_bytes_atomic(path, buf.getbuffer())
+    save_checkpoint(state, path)  # in memory first: a full disk then fails as a plain OSError naming the file
 
 
 def load_checkpoint(path: str | Path) -> dict:

@@ -7,12 +7,13 @@ shipped family) both import it, and neither imports the other at module level.
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..io import InputError
+from ..io import InputError, write_bytes_atomic
 
 CHECKPOINT_FORMAT = "hybridpoint-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -20,6 +21,16 @@ _WRAPPER_PREFIXES = ("module.", "_orig_mod.")
 
 
 SHIPPED_NAME = "hybridpoint-aliked-n16.pt"
+
+
+def save_checkpoint(obj, path: str | Path) -> None:
+    """``torch.save`` of ``obj`` to ``path``, atomically and with the same bytes for the same
+    ``obj``: serialised in memory first (a file's zip archive would be named after its
+    temporary name), then written under a temporary name and renamed (a full disk fails as
+    an OSError naming ``path``)."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    write_bytes_atomic(path, buf.getbuffer())
 
 
 def shipped_checkpoint() -> Path:

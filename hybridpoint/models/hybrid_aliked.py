@@ -23,9 +23,9 @@ import torch
 from torch import nn
 
 from ..geometry.warp import down_coords, upsample
-from ..io import InputError, atomic_path
+from ..io import InputError
 from .aliked import AlikedNet, aliked_config, detect
-from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, strip_prefixes, to_float_image
+from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint, strip_prefixes, to_float_image
 
 
 @dataclass
@@ -94,8 +94,7 @@ class HybridAliked(nn.Module):
         d = self.checkpoint_dict(**extra)
         if half:
             d["model"] = {k: (v.half() if v.is_floating_point() else v) for k, v in d["model"].items()}
-        with atomic_path(path) as tmp:
-            torch.save(d, tmp)
+        save_checkpoint(d, path)
 
     @classmethod
     def from_checkpoint(cls, ckpt: dict, path: str | Path, device=None) -> HybridAliked:

@@ -19,11 +19,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..io import InputError, atomic_path
+from ..io import InputError
 from .checkpoint import (  # noqa: F401  (CHECKPOINT_*, shipped_checkpoint: re-exported, importers use them here)
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
     SHIPPED_NAME,
+    save_checkpoint,
     shipped_checkpoint,
     strip_prefixes,
     to_float_image,
@@ -143,8 +144,7 @@ class HybridPoint(nn.Module):
 
     def save(self, path: str | Path, **extra) -> None:
         """Write a checkpoint atomically (``extra``: more top-level keys)."""
-        with atomic_path(path) as tmp:
-            torch.save(checkpoint_dict(self.net, **extra), tmp)
+        save_checkpoint(checkpoint_dict(self.net, **extra), path)
 
     # -- extraction ------------------------------------------------------------
     @torch.inference_mode()

@@ -104,6 +104,8 @@ def test_save_load_round_trip(tmp_path, model):
     img = _checkerboard(48, 48)
     path = tmp_path / "m.pt"
     model.save(path)
+    model.save(tmp_path / "sub" / "another-name.pt")  # the same bytes, whatever the file's (temporary) name
+    assert (tmp_path / "sub" / "another-name.pt").read_bytes() == path.read_bytes()
     loaded = HybridPoint.load(path)
     assert loaded.config == model.config and not loaded.training
     a, b = model.extract(img, threshold=0.0), loaded.extract(img, threshold=0.0)
