@@ -44,6 +44,14 @@ def render(summary: dict, minutes: float | None = None) -> str:
     ]
     if minutes is not None:
         head.append(f"That run took {minutes:.0f} minutes, skipping the steps already complete.")
+    shipped = summary.get("shipped")
+    if shipped:
+        head.append(
+            f"**What ships** (`{shipped['file']}`, sha256 `{shipped['sha256'][:16]}...`): "
+            f"the row `{shipped['label']}`, "
+            f"the best on the validation locations of the candidates and the untrained start; weights: "
+            f"{shipped['weights_from']}; inference rule: its calibrated point."
+        )
     text = render_summary(summary, title="Results: fisheye/perspective matching on locations never used for any choice")
     first, _, rest = text.partition("\n\n")
     return f"{first}\n\n" + " ".join(head) + f"\n\n{rest}"
