@@ -60,9 +60,10 @@ MIN_SCALED_SIDE = 32  # px a side of the fisheye image at --fisheye-scale: ALIKE
     type=float,
     default=None,
     metavar="T",
-    help="Detection threshold T (0 <= T < 1) on the score map of a HybridPoint checkpoint (lower: more keypoints; "
-    "--threshold is RANSAC's). Default: the checkpoint's own (the shipped model: 0.15; paper-family "
-    "checkpoints: 0.015). Example: 0.1.",
+    help="Detection threshold T (0 <= T < 1) on the keypoint scores of a HybridPoint checkpoint (lower: more "
+    "keypoints; --threshold is RANSAC's): the threshold its rule applies, i.e. the calibrated score threshold "
+    "(min_score) where it has one. Default: the checkpoint's own (the shipped model: 0.1, a calibrated score "
+    "threshold; paper-family checkpoints: 0.015). Example: 0.05.",
 )
 @click.option(
     "--matcher",

@@ -230,8 +230,10 @@ def parse_K(text: str) -> np.ndarray:
 def apply_overrides(method, spec, fisheye_scale: float | None = None, threshold: float | None = None):
     """``method`` (built from ``spec``) with the checkpoint's inference rule overridden; returns it.
 
-    aliked family (the model has ``inference``): ``inference.fisheye_scale`` and
-    ``inference.threshold`` replaced. Paper family: the threshold is the method's
+    aliked family (the model has ``inference``): ``inference.fisheye_scale`` and the rule's
+    score threshold replaced: ``inference.min_score`` where the checkpoint holds a calibrated
+    one (its detection threshold at the calibration's floor, as the shipped model), else
+    ``inference.threshold``. Paper family: the threshold is the method's
     ``MethodConfig.threshold``; it has no fisheye rule, so ``fisheye_scale`` is refused
     (``--method ours@S`` upsamples its fisheye image). Other methods, and a fisheye scale
     on top of ``METHOD@S`` / ``METHOD@rect``, are refused.
@@ -258,7 +260,8 @@ def apply_overrides(method, spec, fisheye_scale: float | None = None, threshold:
         )
     inference = getattr(target.model, "inference", None)
     if inference is not None:
-        changes = {"fisheye_scale": fisheye_scale, "threshold": threshold}
+        key = "min_score" if inference.min_score > 0 else "threshold"  # the threshold the rule applies
+        changes = {"fisheye_scale": fisheye_scale, key: threshold}
         target.model.inference = dataclasses.replace(inference, **{k: v for k, v in changes.items() if v is not None})
         return method
     if fisheye_scale is not None:
@@ -420,11 +423,16 @@ def write_hloc(features_path, matches_path, names, feats, matches, scores, binar
     unpacked, one 0/1 float32 per bit (D = 8 x bytes; squared L2 = Hamming distance), with the
     attribute ``binary_bits`` set. matches.h5: the group ``names_to_pair(name0, name1)`` with
     ``matches0`` (N0,) int32 (the index into image 1's keypoints, -1 = unmatched) and
-    ``matching_scores0`` (N0,) float32 (0 where unmatched).
+    ``matching_scores0`` (N0,) float32 (0 where unmatched). Each file is built in memory and
+    then written in one piece, so a failed write (a full disk, a size limit) is a plain
+    OSError (``atomic_path`` names the file), not an HDF5 error on close.
     """
+    import io
+
     import h5py
 
-    with h5py.File(features_path, "w") as fd:
+    fbuf, mbuf = io.BytesIO(), io.BytesIO()
+    with h5py.File(fbuf, "w") as fd:
         for name, (kp, sc, de, size) in zip(names, feats):
             g = fd.create_group(name)
             g.create_dataset("keypoints", data=np.asarray(kp, np.float32).reshape(-1, 2))
@@ -442,10 +450,12 @@ def write_hloc(features_path, matches_path, names, feats, matches, scores, binar
     if len(matches):
         m0[matches[:, 0]] = matches[:, 1]
         s0[matches[:, 0]] = scores
-    with h5py.File(matches_path, "w") as fd:
+    with h5py.File(mbuf, "w") as fd:
         g = fd.create_group(names_to_pair(*names))
         g.create_dataset("matches0", data=m0)
         g.create_dataset("matching_scores0", data=s0)
+    Path(features_path).write_bytes(fbuf.getvalue())
+    Path(matches_path).write_bytes(mbuf.getvalue())
 
 
 class _Stages:

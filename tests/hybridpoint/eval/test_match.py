@@ -247,12 +247,21 @@ def test_detection_threshold_and_fisheye_scale_override_the_shipped_rule(small_p
 
     _check_same(default, api())
     assert default["method"]["inference"] == dataclasses.asdict(own)
-    _check_same(low, model.extract([fe, persp], max_keypoints=5000, fisheye=[True, False], threshold=0.05))
-    _check_same(low, api(threshold=0.05))
-    assert low["method"]["inference"] == {**dataclasses.asdict(own), "threshold": 0.05}
+    # the threshold the rule applies: the calibrated score threshold where the checkpoint holds one
+    # (detection at the calibration's floor), else the detection threshold
+    key = "min_score" if own.min_score > 0 else "threshold"
+    if key == "threshold":
+        _check_same(low, model.extract([fe, persp], max_keypoints=5000, fisheye=[True, False], threshold=0.05))
+    else:  # the same keypoints as the floor's, filtered by their scores in numpy
+        model.inference = dataclasses.replace(own, min_score=0.0)
+        floor = model.extract([fe, persp], max_keypoints=5000, fisheye=[True, False])
+        keep = [f["scores"] >= np.float32(0.05) for f in floor]
+        _check_same(low, [{k: f[k][m] for k in ("keypoints", "descriptors")} for f, m in zip(floor, keep)])
+    _check_same(low, api(**{key: 0.05}))
+    assert low["method"]["inference"] == {**dataclasses.asdict(own), key: 0.05}
     _check_same(scaled, api(fisheye_scale=1.5))
     assert scaled["method"]["inference"] == {**dataclasses.asdict(own), "fisheye_scale": 1.5}
-    _check_same(both, api(fisheye_scale=3.0, threshold=0.3))
+    _check_same(both, api(fisheye_scale=3.0, **{key: 0.3}))
     # and they change what is extracted: a lower threshold keeps more keypoints in both images,
     # another fisheye scale other fisheye keypoints (the perspective image is untouched)
     assert low["keypoints"][0] > default["keypoints"][0] and low["keypoints"][1] > default["keypoints"][1]
@@ -325,5 +334,6 @@ def test_help_shows_the_override_flags_with_the_shipped_defaults(capsys):
     assert "--fisheye-scale S Upsample the fisheye image by S (0 < S <= 8)" in text
     assert f"(the shipped model: {inf['fisheye_scale']:g})" in text
     assert "--detection-threshold T Detection threshold T (0 <= T < 1)" in text
-    assert f"(the shipped model: {inf['threshold']:g};" in text
+    rule = inf["min_score"] if inf.get("min_score", 0) > 0 else inf["threshold"]  # the threshold its rule applies
+    assert f"(the shipped model: {rule:g}" in text
     assert "--fisheye-scale 1.5 --detection-threshold 0.1" in text  # the example

@@ -130,6 +130,7 @@ def test_a_calibrated_threshold_ships_as_min_score():
     img = cv2.imread(str(REPO / "data" / "examples" / "fisheye.png"), cv2.IMREAD_GRAYSCALE)
     img = cv2.resize(img, (160, 160), interpolation=cv2.INTER_AREA)
     m = HybridPoint.load()
+    m.inference = dataclasses.replace(m.inference, min_score=0.0)  # the floor's features, unfiltered
     low = m.extract(img, max_keypoints=5000, fisheye=True, threshold=ALIKED_FLOOR)
     for t in (0.05, 0.15):
         m.inference = dataclasses.replace(m.inference, threshold=ALIKED_FLOOR, min_score=t)
