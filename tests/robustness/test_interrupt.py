@@ -38,8 +38,13 @@ so that the delay lands inside the work.
 Independent cases of one command run two at a time (``run_cases``), and each test prints
 its table of cases (``pytest -rA`` shows it).
 
-Behind the ``soak`` marker (``make soak``): more moments per command, the other commands'
-SIGKILL cases, and the pipeline killed again and again.
+``make test`` runs two SIGKILL moments per command (a unit cut in half, the last file cut in
+half), one SIGTERM per command, two training and two fine-tuning cases (SIGKILL and SIGTERM mid-step): each kind of
+interruption of a command once. Behind the ``soak`` marker (``make soak``, which CI runs
+too): the other moments per command (inside an HDF5 dataset, the last file complete but not
+renamed, seeded random moments, Ctrl-C to the group, a scheduler's SIGTERM to the group,
+SIGINT during a rename), the other commands' SIGKILL cases, the other training cases, the
+torchrun stop, and the demo pipeline killed then stopped, and killed again and again.
 """
 
 from __future__ import annotations
@@ -578,13 +583,16 @@ def reference(inputs, hook_dir, tmp_path_factory):
 
 
 def _kills(cmd: Command) -> tuple[list[str], list[str]]:
-    """The SIGKILL moments of a command: (fast, soak). Fast: a unit's temporary cut in half
-    and HDF5 writing stopped inside a dataset (PNG: the temporary complete, not renamed),
-    index.json (the file written last) complete and cut in half, a seeded random moment."""
+    """The SIGKILL moments of a command: (fast, soak). Fast (make test): a unit's temporary
+    cut in half, and the file written last (index.json) cut in half. Soak (make soak): HDF5
+    writing stopped inside a dataset (PNG: the temporary complete, not renamed), the last file
+    complete but not renamed, seeded random moments, after a unit's rename, a third unit cut,
+    the command's own extra moments."""
     u = cmd.unit
     mid = f"h5:{u}:2" if u.endswith(".h5") else f"before:{u}:2"
-    fast = [f"partial:{u}:2", mid, f"before:{cmd.last}:1", f"partial:{cmd.last}:1", "random:1"]
-    soak = [f"after:{u}:1", f"partial:{u}:3", *cmd.extra_kills, "random:2:workers" if cmd.pool else "random:2"]
+    fast = [f"partial:{u}:2", f"partial:{cmd.last}:1"]
+    soak = [mid, f"before:{cmd.last}:1", "random:1", f"after:{u}:1", f"partial:{u}:3", *cmd.extra_kills]
+    soak.append("random:2:workers" if cmd.pool else "random:2")
     if u.endswith(".h5"):
         soak.append(f"before:{u}:2")
     return fast, soak
@@ -693,15 +701,17 @@ def _check_stopped(r: Result, signum: int, prog: str, out: Path) -> str:
 
 
 def _stop_cases(cmd: Command) -> tuple[list, list]:
-    """(fast, soak) lists of (hook, extra options): SIGTERM to the process after its 2nd unit;
-    Ctrl-C (SIGINT to the process group) and a scheduler's SIGTERM to the group while two
-    workers write units (commands with a pool); SIGINT while a unit is being renamed."""
+    """(fast, soak) lists of (hook, extra options). Fast (make test): SIGTERM to the process
+    after its 2nd unit. Soak: Ctrl-C (SIGINT to the process group; with two workers writing
+    units for commands with a pool), a scheduler's SIGTERM to the group while two workers
+    write, SIGINT while a unit is being renamed."""
     u = cmd.unit
+    fast = [(f"after:{u}:2:TERM", [])]
     if not cmd.pool:
-        return [(f"after:{u}:2:TERM", []), (f"before:{u}:2:INTPG", [])], []
+        return fast, [(f"before:{u}:2:INTPG", [])]
     w2 = ["--workers", "2"]
     group_term = f"h5:{u}:1:TERMPG" if u.endswith(".h5") else f"before:{u}:1:TERMPG"
-    return [(f"after:{u}:2:TERM", []), (f"after:{u}:1:INTPG", w2)], [(group_term, w2), (f"before:{u}:2:INT", [])]
+    return fast, [(f"after:{u}:1:INTPG", w2), (group_term, w2), (f"before:{u}:2:INT", [])]
 
 
 def _stop_case(name: str, hook: str, more: list, inputs: Path, hook_dir: Path, ref: Reference):
@@ -730,7 +740,7 @@ def test_stop_signal(name, inputs, hook_dir, reference, tmp_path):
 
 
 @pytest.mark.soak
-@pytest.mark.parametrize("name", [n for n, c in COMMANDS.items() if c.pool])
+@pytest.mark.parametrize("name", list(COMMANDS))
 def test_stop_signal_more(name, inputs, hook_dir, reference, tmp_path):
     ref = reference(name)
     _, soak = _stop_cases(COMMANDS[name])
@@ -807,17 +817,20 @@ def _train_case(args, kill: str, kept, signum, inputs: Path, hook_dir: Path, ref
     return case
 
 
-TRAIN_CASES = {  # hook -> (signal, step of the checkpoint left)
+TRAIN_CASES = {  # hook -> (signal, step of the checkpoint left); make test
     "backward:3": (signal.SIGKILL, 2),  # mid-step 3: resume from the step-2 checkpoint
+    "backward:3:TERM": (signal.SIGTERM, 3),  # during step 3: it finishes step 3 and checkpoints it
+}
+TRAIN_SOAK = {  # make soak
     "partial:checkpoint.pt:2": (signal.SIGKILL, 2),  # mid-write of the step-4 checkpoint: the step-2 one stays
     "before:checkpoint.pt:1": (signal.SIGKILL, None),  # the first checkpoint complete, not renamed: none
     "random:1": (signal.SIGKILL, "any"),  # a seeded moment after the first checkpoint
-    "backward:3:TERM": (signal.SIGTERM, 3),  # during step 3: it finishes step 3 and checkpoints it
     "before:checkpoint.pt:1:INT": (signal.SIGINT, 3),  # Ctrl-C while the step-2 checkpoint is written
     # a scheduler's SIGTERM to the whole group, DataLoader workers included: they ignore it, the step ends
     "backward:3:TERMPG:workers": (signal.SIGTERM, 3),
+    "backward:6": (signal.SIGKILL, 4),
+    "after:checkpoint.pt:3": (signal.SIGKILL, 6),
 }
-TRAIN_SOAK = {"backward:6": (signal.SIGKILL, 4), "after:checkpoint.pt:3": (signal.SIGKILL, 6)}
 
 
 FINETUNE_CASES = {
@@ -860,7 +873,7 @@ def test_interrupt_training_more(kind, inputs, hook_dir, train_ref, tmp_path):
 # -- torchrun ------------------------------------------------------------------------------------------
 
 
-@pytest.mark.slow
+@pytest.mark.soak
 def test_torchrun_sigterm_stops_every_rank_at_one_step(inputs, hook_dir, tmp_path):
     """SIGTERM to the torchrun parent (sent by rank 0 during its step 3; torchrun passes it to
     every rank): the ranks agree on the step, finish it, rank 0 checkpoints it, all exit by
@@ -934,6 +947,7 @@ def _check_demo(run_dir: Path, ref: Path, what: str) -> None:
     assert same_weights(ck, ck_ref), f"{what}: fine-tuned weights differ"
 
 
+@pytest.mark.soak
 def test_pipeline_killed_then_stopped_resumes_to_the_same_results(hook_dir, tmp_path_factory, tmp_path):
     """The demo pipeline: SIGKILL to its process group inside hybrid-eval (after its 2nd feature
     chunk); the rerun stopped by SIGTERM to the pipeline alone (a scheduler's preemption)

@@ -84,7 +84,7 @@ def dynamic_file(tmp_path_factory):
 
 
 @needs_onnx
-@pytest.mark.slow
+@pytest.mark.soak
 @pytest.mark.parametrize(
     "name,size,fisheye",
     [("fisheye", 256, True), ("perspective", None, False), ("fisheye", 256, False)],
@@ -109,7 +109,7 @@ def test_dynamic_export_equals_the_torch_model(model, dynamic_file, name, size, 
 
 
 @needs_onnx
-@pytest.mark.slow
+@pytest.mark.soak
 def test_metadata_holds_the_inference_rule(model, dynamic_file):
     from hybridpoint.models.export import read_metadata
 
@@ -130,7 +130,7 @@ def test_metadata_holds_the_inference_rule(model, dynamic_file):
 
 
 @needs_onnx
-@pytest.mark.slow
+@pytest.mark.soak
 def test_fixed_size_export_by_the_command(model, tmp_path, capsys):
     from hybridpoint.models.export import onnx_extract, read_metadata
 
