@@ -27,6 +27,10 @@ Modes (``mode``):
   in Python and in C libraries (HDF5, libpng, torch's zip writer) alike.
 - ``aslimit``: ``RLIMIT_AS`` = 1 GiB, so an image that were decoded instead of refused from
   its header (the 30000x30000 PNG: 2.7 GB) could not be.
+
+``make test`` runs the first case of each group (the id's first word: shard, index, label,
+ckpt, cfg, cam, face, write, out, ...), each kind of bad input once; ``make soak`` (which CI
+runs too) runs every case.
 """
 
 from __future__ import annotations
@@ -679,8 +683,21 @@ def run_case(case: Case, argv: list[str], work: Path, scratch: Path) -> tuple[su
     return r, inside
 
 
+def _group(case: Case) -> str:
+    return case.id.split("-")[0]  # shard, index, label, ckpt, cfg, cam, face, write, out, ...
+
+
+# make test runs the first case of each group (each kind of bad input once); make soak all of them
+_FIRST = {}
+for _c in CASES:
+    _FIRST.setdefault(_group(_c), _c.id)
+
+
 def _marks(case: Case):
-    return [pytest.mark.xfail(strict=True, reason=case.xfail)] if case.xfail else []
+    marks = [pytest.mark.xfail(strict=True, reason=case.xfail)] if case.xfail else []
+    if _FIRST[_group(case)] != case.id:
+        marks.append(pytest.mark.soak)
+    return marks
 
 
 @pytest.mark.parametrize("case", [pytest.param(c, id=c.id, marks=_marks(c)) for c in CASES])
