@@ -335,7 +335,8 @@ def shipped_record(label: str, source: Path | None) -> dict:
 @click.option(
     "--install",
     is_flag=True,
-    help="Copy ours (fp16, with its calibrated scale and threshold) to hybridpoint/weights/ (what ships).",
+    help="Write what ships (the best on validation of ours and the untrained start; float32, with its calibrated "
+    "rule) to hybridpoint/weights/hybridpoint-aliked-n16.pt.",
 )
 @click.option("--quick", is_flag=True, help="Smoke-test sizes: a few steps on a few images.")
 def main(out, panoramas, test_panoramas, checkpoints, seeds, no_ablation, write_docs, install, quick) -> None:
@@ -452,8 +453,11 @@ def main(out, panoramas, test_panoramas, checkpoints, seeds, no_ablation, write_
     from .shipped_report import render, trim
 
     result = trim(json.loads(summary.read_text()))
-    if install or write_docs:
+    same = source is not None and SHIPPED.is_file() and SHIPPED.read_bytes() == source.read_bytes()
+    if install or same:  # the summary names the shipped file only when it is what was chosen
         result["shipped"] = shipped_record(ship, source)
+    elif write_docs:
+        print("pipeline: the shipped file is not the model chosen here (run with --install); docs name no shipped file")
     page = render(result, minutes=(time.perf_counter() - t0) / 60)
     (out / "results.md").write_text(page)
     if write_docs:

@@ -146,6 +146,8 @@ class HybridPointMethod(Method):
         self.family = getattr(self.model.config, "family", "hybridpoint")
         if self.family == "aliked":
             self.threshold_grid, self.floor = ALIKED_THRESHOLDS, ALIKED_FLOOR
+            if self.cfg.detect_floor:  # the calibration filters the floor's features by score itself
+                self.model.inference = dataclasses.replace(self.model.inference, min_score=0.0)
 
     @staticmethod
     def _shipped_inference():

@@ -233,3 +233,27 @@ def test_cli_refuses_both_steps_at_once(sets, tmp_path):
     with pytest.raises(SystemExit) as e:
         main([str(val), "--calibrate", "--calibration", str(tmp_path / "x.json"), "--out", str(tmp_path / "o")])
     assert e.value.code == 2
+
+
+def test_floor_features_are_not_filtered_by_a_checkpoint_s_min_score():
+    """A checkpoint that ships a calibrated score threshold (min_score, as the shipped model) is
+    calibrated again on its floor's features: detect_floor drops its min_score (for ours and the
+    start, which runs by the shipped rule), so the grid below it is not cut off."""
+    import dataclasses
+
+    from hybridpoint.eval.base import ALIKED_FLOOR, MethodConfig
+    from hybridpoint.eval.methods import build_method, parse_methods
+
+    img = cv2.resize(
+        cv2.imread(str(REPO / "data" / "examples" / "fisheye.png"), cv2.IMREAD_GRAYSCALE),
+        (160, 160),
+        interpolation=cv2.INTER_AREA,
+    )
+    for spec in parse_methods("ours,start"):
+        m = build_method(spec, MethodConfig(detect_floor=True))
+        assert m.model.inference.min_score == 0.0
+        f = m.extract(img)
+        plain = build_method(spec, MethodConfig())
+        plain.model.inference = dataclasses.replace(plain.model.inference, threshold=ALIKED_FLOOR, min_score=0.0)
+        np.testing.assert_array_equal(f.keypoints, plain.extract(img).keypoints)
+        assert (f.scores < 0.05).any()  # below any calibrated score threshold the shipped file holds
