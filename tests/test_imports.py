@@ -152,3 +152,32 @@ def test_the_cli_kit_is_on_the_ground_floor():
     assert "datagen.cli.cubemap" in dg
     for m, deps in dg.items():
         assert not [d for d in deps if d.startswith("hybridpoint.cli")], m
+
+
+TRAINING = ("hybridpoint.train", "hybridpoint.finetune", "hybridpoint.adaptation", "hybridpoint.labels")
+TRAINING += ("hybridpoint.losses", "hybridpoint.augment")
+
+
+def _reach(g: dict, m: str) -> set:
+    """Every project module ``m`` imports, at any depth."""
+    seen, todo = set(), [m]
+    while todo:
+        for d in g.get(todo.pop(), ()):
+            if d in g and d not in seen:
+                seen.add(d)
+                todo.append(d)
+    return seen
+
+
+def test_training_and_evaluation_do_not_import_each_other():
+    """The layering of docs/architecture.md: training (the loops, labels, losses, augmentation)
+    never imports eval, and eval never imports training, at any depth; both stand on models,
+    geometry and shards."""
+    g = graph("hybridpoint")
+    assert set(TRAINING) <= set(g)
+    for m in TRAINING:
+        bad = sorted(d for d in _reach(g, m) if d.startswith("hybridpoint.eval"))
+        assert not bad, f"{m} imports {bad}"
+    for m in (m for m in g if m.startswith("hybridpoint.eval")):
+        bad = sorted(d for d in _reach(g, m) if d in TRAINING)
+        assert not bad, f"{m} imports {bad}"
