@@ -23,6 +23,21 @@ from .methods import MethodConfig, OpenCVMethod
 DEFAULT_THRESHOLDS = (0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3)
 
 
+def _kpd(f) -> tuple:
+    """(keypoints, scores, descriptors) of an extract() dict or a ``Features``."""
+    return (
+        (f["keypoints"], f["scores"], f["descriptors"])
+        if isinstance(f, dict)
+        else (f.keypoints, f.scores, f.descriptors)
+    )
+
+
+def _pair(a, b, tp, tf) -> dict:
+    """The pair's metrics at eps 3 with the protocol's 1000 / 300 keypoint budget (float descriptors)."""
+    v, *_ = metrics.pair_metrics(*_kpd(a), *_kpd(b), tp, tf, (3.0,), False, 1000, 300)
+    return v
+
+
 def calibrate_threshold(
     checkpoint: str | Path,
     sets: list,
@@ -67,37 +82,8 @@ def calibrate_threshold(
         for k in range(len(views)):
             tp, tf = view_mapping(cam, s["perspective/K"][k], s["perspective/H"][k], (w, h))
             for j, t in enumerate(ths):
-                a, b = feats[0][j], feats[1 + k][j]
-                v, *_ = metrics.pair_metrics(
-                    a["keypoints"],
-                    a["scores"],
-                    a["descriptors"],
-                    b["keypoints"],
-                    b["scores"],
-                    b["descriptors"],
-                    tp,
-                    tf,
-                    (3.0,),
-                    False,
-                    1000,
-                    300,
-                )
-                rows[t].append(v)
-            v, *_ = metrics.pair_metrics(
-                sf[0].keypoints,
-                sf[0].scores,
-                sf[0].descriptors,
-                sf[1 + k].keypoints,
-                sf[1 + k].scores,
-                sf[1 + k].descriptors,
-                tp,
-                tf,
-                (3.0,),
-                False,
-                1000,
-                300,
-            )
-            sift_rows.append(v)
+                rows[t].append(_pair(feats[0][j], feats[1 + k][j], tp, tf))
+            sift_rows.append(_pair(sf[0], sf[1 + k], tp, tf))
     sift_correct = float(np.mean([r["correct@3"] for r in sift_rows]))
     table = []
     for t in ths:

@@ -219,6 +219,15 @@ class AlikedNet(nn.Module):
         pad = (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2)
         if ph or pw:
             image = F.pad(image, pad, mode="replicate")
+        fmap, score = self.dense_padded(image)
+        if ph or pw:
+            fmap = fmap[..., pad[2] : pad[2] + h, pad[0] : pad[0] + w]
+            score = score[..., pad[2] : pad[2] + h, pad[0] : pad[0] + w]
+        return fmap, score
+
+    def dense_padded(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``dense`` of a (B, 3, H, W) image whose H and W are multiples of 32 (no padding, no crop);
+        the ONNX export (export.py) pads and crops around it without ``dense``'s shape branch."""
         x1 = self.block1(image)
         x2 = self.block2(self.pool2(x1))
         x3 = self.block3(self.pool4(x2))
@@ -229,12 +238,7 @@ class AlikedNet(nn.Module):
         x3 = F.interpolate(self.gate(self.conv3(x3)), scale_factor=8, **up)
         x4 = F.interpolate(self.gate(self.conv4(x4)), scale_factor=32, **up)
         x = torch.cat([x1, x2, x3, x4], dim=1)
-        score = torch.sigmoid(self.score_head(x))
-        fmap = F.normalize(x, p=2, dim=1)
-        if ph or pw:
-            fmap = fmap[..., pad[2] : pad[2] + h, pad[0] : pad[0] + w]
-            score = score[..., pad[2] : pad[2] + h, pad[0] : pad[0] + w]
-        return fmap, score
+        return F.normalize(x, p=2, dim=1), torch.sigmoid(self.score_head(x))
 
     def descriptors(self, fmap: torch.Tensor, keypoints: list[torch.Tensor]) -> list[torch.Tensor]:
         return self.desc_head(fmap, keypoints)

@@ -36,7 +36,8 @@ keypoints are mapped back by x_in = (x + 0.5) / s - 0.5.
 What had to be rewritten for torch.export (torch 2.13, ``torch.onnx.export(dynamo=True)``),
 with the same parameters and arithmetic: ``AlikedNet.dense`` branches on the size
 (``if ph or pw``), which torch.export cannot decide for a symbolic H and W, so
-``OnnxExtractor.dense`` always pads (by 0 where nothing is needed); ``detect`` takes a
+``OnnxExtractor.dense`` always pads (by 0 where nothing is needed) and crops around the
+same network body (``AlikedNet.dense_padded``); ``detect`` takes a
 variable number of keypoints (``torch.nonzero``, Python loops over the batch), so here
 NMS, the border and the top-K are masks and ``TopK`` over the flattened map with a fixed
 K = min(``max_keypoints``, H W) and a validity count; ``SDDH.forward`` branches on the
@@ -67,6 +68,7 @@ from torch import nn
 
 from ..io import InputError, atomic_path
 from .aliked import SDDH, AlikedNet
+from .checkpoint import to_float_image
 
 ONNX_FORMAT = "hybridpoint-onnx"
 ONNX_FORMAT_VERSION = 1
@@ -178,24 +180,11 @@ class OnnxExtractor(nn.Module):
 
     def dense(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """AlikedNet.dense without its shape branch (always pads, by 0 where nothing is needed)."""
-        net = self.net
         image = image.expand(-1, 3, -1, -1)
         h, w = image.shape[-2:]
         ph, pw = (h + 31) // 32 * 32 - h, (w + 31) // 32 * 32 - w  # (-h) % 32, (-w) % 32
         pad = (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2)
-        image = F.pad(image, pad, mode="replicate")
-        x1 = net.block1(image)
-        x2 = net.block2(net.pool2(x1))
-        x3 = net.block3(net.pool4(x2))
-        x4 = net.block4(net.pool4(x3))
-        up = dict(mode="bilinear", align_corners=True)
-        x1 = net.gate(net.conv1(x1))
-        x2 = F.interpolate(net.gate(net.conv2(x2)), scale_factor=2, **up)
-        x3 = F.interpolate(net.gate(net.conv3(x3)), scale_factor=8, **up)
-        x4 = F.interpolate(net.gate(net.conv4(x4)), scale_factor=32, **up)
-        x = torch.cat([x1, x2, x3, x4], dim=1)
-        score = torch.sigmoid(net.score_head(x))
-        fmap = F.normalize(x, p=2, dim=1)
+        fmap, score = self.net.dense_padded(F.pad(image, pad, mode="replicate"))
         fmap = fmap[..., pad[2] : pad[2] + h, pad[0] : pad[0] + w]
         score = score[..., pad[2] : pad[2] + h, pad[0] : pad[0] + w]
         return fmap, score
@@ -419,19 +408,7 @@ def onnx_extract(session, image: np.ndarray, fisheye: bool = False) -> dict[str,
     meta = read_metadata(session)
     if not meta.get("hybridpoint.format", "").startswith(ONNX_FORMAT + "/"):
         raise InputError("onnx_extract: not a hybridpoint ONNX export (no hybridpoint.format in its metadata)")
-    a = np.asarray(image)
-    if a.ndim == 3 and a.shape[-1] == 1:
-        a = a[..., 0]
-    if a.ndim != 2:
-        raise InputError(f"onnx_extract: expected a grayscale (H, W) image, got shape {a.shape}")
-    if a.dtype == np.uint8:
-        x = a.astype(np.float32) / np.float32(255.0)
-    elif np.issubdtype(a.dtype, np.floating):
-        x = a.astype(np.float32)
-        if x.size and not (x.min() >= 0.0 and x.max() <= 1.0):
-            raise InputError("onnx_extract: float pixels must lie in [0, 1] (pass uint8 for 0..255)")
-    else:
-        raise InputError(f"onnx_extract: expected uint8 or float pixels, got {a.dtype}")
+    x = to_float_image(image, "onnx_extract")[0].numpy()  # the checks and the [0, 1] scaling of extract
     s = float(meta["fisheye_scale"] if fisheye else meta["perspective_scale"])
     x = np.ascontiguousarray(_resize_bilinear(x, s))
     if meta["input_size"] != "dynamic":
