@@ -156,11 +156,12 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
     tf = torch.from_numpy(f_up)[None, None]
     tv = torch.from_numpy(v_img)[:, None]
 
-    fmap_f, score_f = student.dense(tf)
-    fmap_v, score_v = student.dense(tv)
+    # feature fields, not maps: the descriptors read them at the keypoints (AlikedNet.features)
+    fmap_f, score_f = student.features(tf)
+    fmap_v, score_v = student.features(tv)
     with torch.no_grad():
-        fmap_v_t, score_v_t = teacher.dense(tv)
-        fmap_f_t, score_f_t = teacher.dense(tf) if cfg.fisheye_keep_weight > 0 else (None, None)
+        fmap_v_t, score_v_t = teacher.features(tv)
+        fmap_f_t, score_f_t = teacher.features(tf) if cfg.fisheye_keep_weight > 0 else (None, None)
 
     # fisheye valid region at the upsampled resolution
     ys, xs = np.mgrid[0:fh, 0:fw].astype(np.float64)
@@ -217,7 +218,7 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
     sf = score_f[0, 0]
     l_det = ((sf - target) ** 2)[covered].mean() if covered.any() else sf.sum() * 0
     l_keep = ((score_v - score_v_t) ** 2).mean()
-    l_desc = torch.stack(desc_losses).mean() if desc_losses else fmap_f.sum() * 0
+    l_desc = torch.stack(desc_losses).mean() if desc_losses else score_f.sum() * 0
     loss = cfg.desc_weight * l_desc + cfg.det_weight * l_det + cfg.keep_weight * l_keep
     parts = {"desc": l_desc.item(), "det": l_det.item(), "keep": l_keep.item()}
     if cfg.desc_keep_weight > 0 and keep_losses:

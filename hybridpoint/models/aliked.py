@@ -144,20 +144,27 @@ class SDDH(nn.Module):
         self.sf_conv = nn.Conv2d(dim, dim, kernel_size=1, bias=False)
         self.agg_weights = nn.Parameter(torch.rand(n_pos, dim, dim))
 
-    def _patches(self, fmap: torch.Tensor, kp_int: torch.Tensor) -> torch.Tensor:
-        """(C, H, W), (N, 2) integer (x, y) -> (N, C, k, k) patches, as the reference clamps them."""
-        c, h, w = fmap.shape
+    def _patch_pixels(self, kp_int: torch.Tensor, h: int, w: int) -> torch.Tensor:
+        """(N, 2) integer (x, y) -> (N, k, k, 2) the (x, y) pixels of each keypoint's k x k patch,
+        clamped as the reference clamps them."""
         ps = self.kernel
         corner = (kp_int - ps / 2 + 1).long()  # truncation towards zero, as the reference
         cx = corner[:, 0].clamp(min=0, max=w - 1 - ps)
         cy = corner[:, 1].clamp(min=0, max=h - 1 - ps)
-        r = torch.arange(ps, device=fmap.device)
+        r = torch.arange(ps, device=kp_int.device)
         rows = (cy[:, None] + r[None]).reshape(-1, ps, 1).expand(-1, ps, ps)
         cols = (cx[:, None] + r[None]).reshape(-1, 1, ps).expand(-1, ps, ps)
-        return fmap[:, rows, cols].permute(1, 0, 2, 3)
+        return torch.stack([cols, rows], dim=-1)
 
-    def forward(self, fmap: torch.Tensor, keypoints: list[torch.Tensor]) -> list[torch.Tensor]:
-        """fmap (B, C, H, W); keypoints: B tensors (N_i, 2) of (x, y) pixels -> B tensors (N_i, C), unit rows."""
+    def _patches(self, fmap: torch.Tensor, kp_int: torch.Tensor) -> torch.Tensor:
+        """(C, H, W), (N, 2) integer (x, y) -> (N, C, k, k) patches."""
+        px = self._patch_pixels(kp_int, *fmap.shape[-2:])
+        return fmap[:, px[..., 1], px[..., 0]].permute(1, 0, 2, 3)
+
+    def forward(self, fmap, keypoints: list[torch.Tensor]) -> list[torch.Tensor]:
+        """fmap (B, C, H, W) or a ``FeatureField``; keypoints: B tensors (N_i, 2) of (x, y) pixels
+        -> B tensors (N_i, C), unit rows."""
+        field = fmap if isinstance(fmap, FeatureField) else None
         b, c, h, w = fmap.shape
         lim = max(h, w) / 4.0
         scale = torch.tensor([2.0 / (w - 1), 2.0 / (h - 1)], device=fmap.device, dtype=fmap.dtype)
@@ -166,21 +173,105 @@ class SDDH(nn.Module):
             kp = keypoints[i].to(fmap.dtype)
             n = len(kp)
             if n == 0:
-                out.append(fmap.new_zeros((0, c)))
+                out.append(kp.new_zeros((0, c)))
                 continue
-            patch = self._patches(fmap[i], kp.long())
+            if field is None:
+                patch = self._patches(fmap[i], kp.long())
+            else:
+                patch = field.at(i, self._patch_pixels(kp.long(), h, w).reshape(-1, 2))
+                patch = patch.reshape(c, n, self.kernel, self.kernel).permute(1, 0, 2, 3)
             off = (
                 self.offset_conv(patch).clamp(-lim, lim)[:, :, 0, 0].view(n, 2, self.n_pos).permute(0, 2, 1)
             )  # (N, M, 2) x, y
-            pos = (kp[:, None] + off) * scale - 1.0
-            feat = F.grid_sample(
-                fmap[i : i + 1], pos.reshape(1, n * self.n_pos, 1, 2), mode="bilinear", align_corners=True
-            )
-            feat = feat.reshape(c, n, self.n_pos, 1).permute(1, 0, 2, 3)  # (N, C, M, 1)
+            if field is None:
+                pos = (kp[:, None] + off) * scale - 1.0
+                feat = F.grid_sample(
+                    fmap[i : i + 1], pos.reshape(1, n * self.n_pos, 1, 2), mode="bilinear", align_corners=True
+                )
+                feat = feat.reshape(c, n, self.n_pos, 1).permute(1, 0, 2, 3)  # (N, C, M, 1)
+            else:
+                feat = field.sample(i, (kp[:, None] + off).reshape(-1, 2))  # (C, N * M)
+                feat = feat.reshape(c, n, self.n_pos, 1).permute(1, 0, 2, 3)  # (N, C, M, 1)
             feat = F.selu(self.sf_conv(feat)).squeeze(-1)  # (N, C, M)
             desc = torch.einsum("ncp,pcd->nd", feat, self.agg_weights)
             out.append(F.normalize(desc, p=2.0, dim=1))
         return out
+
+
+class FeatureField:
+    """ALIKED's full-resolution feature map F, evaluated only where it is read.
+
+    F at a pixel is the unit-normalised concatenation of the four gated 1x1 projections
+    (full, 1/2, 1/8 and 1/32 resolution), the coarse ones bilinearly upsampled with
+    ``align_corners=True``. ``AlikedNet.dense`` builds all of it (dim channels at every
+    pixel); the descriptor head reads F at 9 + 4 * M pixels per keypoint, so this keeps
+    the four projections and computes F at those pixels alone: the upsampled value at a
+    pixel is the coarse map bilinearly sampled at the same normalised position (what
+    ``F.interpolate`` computes), and ``sample`` is ``grid_sample``'s bilinear rule with
+    zeros outside the map. Equal to sampling ``dense``'s map up to float rounding
+    (``tests/hybridpoint/models/test_aliked.py``), at a fraction of its time and memory,
+    forward and backward.
+    """
+
+    def __init__(self, parts: list[torch.Tensor], size: tuple[int, int], offset: tuple[int, int] = (0, 0)):
+        self.parts = parts  # (B, c, Hp, Wp), (B, c, Hp/2, Wp/2), (B, c, Hp/8, .), (B, c, Hp/32, .)
+        self.size = size  # (H, W) of the map (the image before padding to a multiple of 32)
+        self.offset = offset  # (x, y) of pixel (0, 0) in the padded frame
+        self.padded = tuple(parts[0].shape[-2:])
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        return (self.parts[0].shape[0], sum(p.shape[1] for p in self.parts), *self.size)
+
+    @property
+    def device(self) -> torch.device:
+        return self.parts[0].device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.parts[0].dtype
+
+    def __getitem__(self, index: slice) -> FeatureField:
+        """The field of a batch slice (``field[k : k + 1]``), as a tensor map's."""
+        if not isinstance(index, slice):
+            raise TypeError("FeatureField: index with a slice (field[k : k + 1])")
+        return FeatureField([p[index] for p in self.parts], self.size, self.offset)
+
+    def at(self, i: int, xy: torch.Tensor) -> torch.Tensor:
+        """F of image ``i`` at integer pixels ``xy`` (P, 2) (x, y) of the map -> (dim, P)."""
+        hp, wp = self.padded
+        # each distinct pixel once (a keypoint's patch and sample taps overlap its neighbours')
+        idx, inverse = torch.unique(
+            (xy[:, 1].long() + self.offset[1]) * wp + xy[:, 0].long() + self.offset[0], return_inverse=True
+        )
+        qx, qy = idx % wp, idx // wp
+        first = self.parts[0][i]
+        cols = [first.reshape(first.shape[0], -1).index_select(1, idx)]
+        g = torch.stack([qx * (2.0 / (wp - 1)) - 1.0, qy * (2.0 / (hp - 1)) - 1.0], dim=-1).to(self.dtype)
+        g = g.view(1, -1, 1, 2)
+        for part in self.parts[1:]:
+            cols.append(F.grid_sample(part[i : i + 1], g, mode="bilinear", align_corners=True)[0, :, :, 0])
+        return F.normalize(torch.cat(cols, dim=0), p=2, dim=0).index_select(1, inverse)
+
+    def sample(self, i: int, xy: torch.Tensor) -> torch.Tensor:
+        """F of image ``i`` at real positions ``xy`` (P, 2): bilinear, zeros outside -> (dim, P)."""
+        h, w = self.size
+        x0, y0 = torch.floor(xy[:, 0]), torch.floor(xy[:, 1])
+        fx, fy = xy[:, 0] - x0, xy[:, 1] - y0
+        tx = torch.stack([x0, x0 + 1, x0, x0 + 1])  # the four taps, (4, P)
+        ty = torch.stack([y0, y0, y0 + 1, y0 + 1])
+        wt = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
+        wt = wt * ((tx >= 0) & (tx <= w - 1) & (ty >= 0) & (ty <= h - 1))
+        q = torch.stack([tx.clamp(0, w - 1), ty.clamp(0, h - 1)], dim=-1).reshape(-1, 2)
+        return (self.at(i, q).reshape(-1, 4, len(xy)) * wt).sum(1)
+
+    def dense(self) -> torch.Tensor:
+        """The whole map (B, dim, H, W), as ``AlikedNet.dense`` builds it (for checks)."""
+        hp, wp = self.padded
+        up = dict(size=(hp, wp), mode="bilinear", align_corners=True)
+        x = torch.cat([self.parts[0], *(F.interpolate(p, **up) for p in self.parts[1:])], dim=1)
+        ox, oy = self.offset
+        return F.normalize(x, p=2, dim=1)[..., oy : oy + self.size[0], ox : ox + self.size[1]]
 
 
 class AlikedNet(nn.Module):
@@ -240,7 +331,44 @@ class AlikedNet(nn.Module):
         x = torch.cat([x1, x2, x3, x4], dim=1)
         return F.normalize(x, p=2, dim=1), torch.sigmoid(self.score_head(x))
 
-    def descriptors(self, fmap: torch.Tensor, keypoints: list[torch.Tensor]) -> list[torch.Tensor]:
+    def features(self, image: torch.Tensor) -> tuple[FeatureField, torch.Tensor]:
+        """``dense`` without building the feature map: (``FeatureField``, score map (B, 1, H, W)).
+
+        The score head's first layer (1x1, dim -> 8) is linear, and so is the upsampling, so
+        it is applied to each projection at its own resolution and the 8-channel results
+        are upsampled and summed (equal to ``dense``'s score up to float rounding): nothing
+        of dim channels is made at full resolution. The fast path of inference and fine-tuning.
+        """
+        if image.shape[1] == 1:
+            image = image.expand(-1, 3, -1, -1)
+        h, w = image.shape[-2:]
+        ph, pw = (-h) % 32, (-w) % 32
+        pad = (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2)
+        if ph or pw:
+            image = F.pad(image, pad, mode="replicate")
+        x1 = self.block1(image)
+        x2 = self.block2(self.pool2(x1))
+        x3 = self.block3(self.pool4(x2))
+        x4 = self.block4(self.pool4(x3))
+        parts = [
+            self.gate(self.conv1(x1)),
+            self.gate(self.conv2(x2)),
+            self.gate(self.conv3(x3)),
+            self.gate(self.conv4(x4)),
+        ]
+        first = self.score_head[0].weight  # (8, dim, 1, 1); the concatenation's channel blocks in order
+        c = parts[0].shape[1]
+        up = dict(size=image.shape[-2:], mode="bilinear", align_corners=True)
+        s = F.conv2d(parts[0], first[:, :c])
+        for j, part in enumerate(parts[1:], start=1):
+            s = s + F.interpolate(F.conv2d(part, first[:, j * c : (j + 1) * c]), **up)
+        score = torch.sigmoid(self.score_head[1:](s))
+        if ph or pw:
+            score = score[..., pad[2] : pad[2] + h, pad[0] : pad[0] + w]
+        return FeatureField(parts, (h, w), (pad[0], pad[2])), score
+
+    def descriptors(self, fmap, keypoints: list[torch.Tensor]) -> list[torch.Tensor]:
+        """SDDH descriptors at ``keypoints`` from a feature map (B, dim, H, W) or a ``FeatureField``."""
         return self.desc_head(fmap, keypoints)
 
 

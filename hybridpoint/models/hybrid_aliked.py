@@ -180,7 +180,7 @@ class HybridAliked(nn.Module):
             t = to_float_image(im, f"images[{i}]")[0].cpu().numpy()
             s = inf.fisheye_scale if fl else inf.perspective_scale
             x = torch.from_numpy(np.ascontiguousarray(upsample(t, s)))[None, None].to(self.device)
-            fmap, score = self.net.dense(x)
+            fmap, score = self.net.features(x)  # the feature map read at the keypoints only
             vm = None
             if masks[i] is not None:
                 m = np.asarray(masks[i], dtype=np.uint8)

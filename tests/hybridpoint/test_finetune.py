@@ -95,6 +95,35 @@ def test_gradients_reach_trainable_modules_only(tiny):
         assert g > 0, mod
 
 
+def test_step_loss_on_feature_fields_equals_dense_maps(tiny):
+    """step_loss reads the feature map through AlikedNet.features' field; run on dense maps
+    (features replaced by dense, the map built at every pixel) the loss, its parts and every
+    gradient are the same to float rounding: the fast path changes the arithmetic, not the recipe."""
+    s = ShardSet(tiny[0], kind="hybrid").sample(0)
+    cfg = cfg_for(tiny, photometric=False, teacher_views=True, desc_keep_weight=1.0, fisheye_keep_weight=1.0)
+    grads, parts = [], []
+    for dense in (False, True):
+        net = AlikedNet("aliked-t16").eval()
+        net.load_state_dict(torch.load(tiny[1], weights_only=True))
+        teacher = AlikedNet("aliked-t16").eval()
+        teacher.load_state_dict(net.state_dict())
+        with torch.no_grad():
+            for p in net.desc_head.parameters():  # the student away from the teacher: every term acts
+                p.add_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(3)))
+        if dense:
+            net.features, teacher.features = net.dense, teacher.dense
+        loss, part = step_loss(net, teacher, s, cfg, np.random.default_rng(0))
+        loss.backward()
+        grads.append({k: p.grad.clone() for k, p in net.named_parameters() if p.grad is not None})
+        parts.append(part)
+    assert parts[0]["positives"] == parts[1]["positives"] > 20
+    for k in parts[1]:
+        assert parts[0][k] == pytest.approx(parts[1][k], rel=1e-4, abs=1e-6), k
+    assert set(grads[0]) == set(grads[1]) and len(grads[0]) > 10
+    for k, g in grads[1].items():
+        torch.testing.assert_close(grads[0][k], g, atol=1e-4 * float(g.abs().max()) + 1e-8, rtol=1e-3)
+
+
 def test_not_forgetting_terms_vanish_at_the_start(tiny):
     """At the first step the student is the teacher: the keep terms (1 - cosine of descriptors,
     squared score differences) are 0 to rounding, and with teacher_views the descriptor loss is
