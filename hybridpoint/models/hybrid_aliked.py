@@ -1,10 +1,11 @@
-"""``HybridAliked``: an ``aliked``-family network with the inference API of ``HybridPoint``.
+"""``HybridAliked``: the ``aliked`` model family, the ``Extractor`` contract (models/extractor.py)
+over an ``AlikedNet``.
 
 Checkpoints use the project's format (``format`` "hybridpoint-checkpoint", version 1)
 with ``model_config = {"family": "aliked", "variant": ...}`` and an ``inference``
 dict (``InferenceConfig``: the fisheye upsampling factor, NMS radius,
-threshold); ``HybridPoint.load`` dispatches on the family, so every command that takes
-a checkpoint takes these.
+threshold); ``Extractor.load`` (``HybridPoint.load``) dispatches on the family, so every
+command that takes a checkpoint takes these.
 
 ``extract(images, fisheye=...)``: images flagged as fisheye are upsampled by
 ``inference.fisheye_scale`` before detection and their keypoints mapped back to the
@@ -20,12 +21,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
 from ..geometry.warp import down_coords, upsample
 from ..io import InputError
-from .aliked import AlikedNet, aliked_config, detect
-from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint, strip_prefixes, to_float_image
+from .aliked import FAMILY, AlikedNet, aliked_config, detect
+from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint, strip_prefixes
+from .extractor import Extractor, register_family
+
+# Detection thresholds a calibration tries on the family's score (a sigmoid map; the published
+# default is 0.2, the shipped model's 0.15), and the floor below them that their features are
+# extracted at (low enough to fill a 1000/300 budget). eval/base.py's ALIKED_THRESHOLDS and
+# ALIKED_FLOOR are the same numbers for the published ALIKED extractors (a test checks).
+THRESHOLD_GRID = (0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3)
+THRESHOLD_FLOOR = 0.001
 
 
 @dataclass
@@ -63,21 +71,25 @@ def _inference_config(d):
     return InferenceConfig(**d)
 
 
-class HybridAliked(nn.Module):
-    """Load, save and extract with an ``AlikedNet`` (see the module docstring)."""
+@register_family(FAMILY)
+class HybridAliked(Extractor):
+    """Load, save and extract with an ``AlikedNet`` (see the module docstring).
+
+    ``fisheye=``: images flagged fisheye are upsampled by ``inference.fisheye_scale`` (the
+    others by ``inference.perspective_scale``) before detection and their keypoints mapped
+    back to the input's pixels. ``batch_size`` changes nothing: each image is one forward
+    pass (at its own scale). The settings (``InferenceConfig``) come from the checkpoint.
+    """
+
+    threshold_grid = THRESHOLD_GRID
+    floor = THRESHOLD_FLOOR
+    fisheye_rule = True
+    stores_inference = True
 
     def __init__(self, net: AlikedNet | str = "aliked-n16", inference=None):
         super().__init__()
         self.net = net if isinstance(net, AlikedNet) else AlikedNet(net)
         self.inference = _inference_config(inference)
-
-    @property
-    def config(self):
-        return self.net.config
-
-    @property
-    def device(self) -> torch.device:
-        return next(self.net.parameters()).device
 
     def checkpoint_dict(self, **extra) -> dict:
         return {
@@ -131,53 +143,11 @@ class HybridAliked(nn.Module):
         model = cls(net, inference).eval()
         return model.to(device) if device is not None else model
 
-    @torch.inference_mode()
-    def extract(
-        self,
-        images,
-        max_keypoints: int | None = 1000,
-        fisheye=False,
-        threshold: float | None = None,
-        nms_radius: int | None = None,
-        valid_masks=None,
-        as_tensors: bool = False,
-        **_ignored,
-    ) -> list[dict]:
-        """Detect and describe keypoints of uint8 (H, W) images (or floats in [0, 1]).
-
-        ``fisheye``: one bool for all images or one per image; fisheye images are upsampled by
-        ``inference.fisheye_scale``. Returns per image ``keypoints`` (N, 2) (x, y) in the input's
-        pixels, ``scores`` (N,) descending, ``descriptors`` (N, D) unit rows.
-        """
-        th = self.inference.threshold if threshold is None else threshold
-        out = self.extract_thresholds(images, [th], max_keypoints, fisheye, nms_radius, valid_masks, as_tensors)
-        return out[0][0] if not isinstance(images, (list, tuple)) else [r[0] for r in out]
-
-    @torch.inference_mode()
-    def extract_thresholds(
-        self,
-        images,
-        thresholds,
-        max_keypoints: int | None = 1000,
-        fisheye=False,
-        nms_radius: int | None = None,
-        valid_masks=None,
-        as_tensors: bool = False,
-    ) -> list[list[dict]]:
-        """``extract`` at several detection thresholds from one forward pass per image:
-        ``out[i][j]`` is image i at ``thresholds[j]`` (exactly what ``extract(threshold=...)`` gives)."""
-        single = not isinstance(images, (list, tuple))
-        imgs = [images] if single else list(images)
-        flags = [bool(fisheye)] * len(imgs) if isinstance(fisheye, (bool, np.bool_)) else [bool(f) for f in fisheye]
-        if len(flags) != len(imgs):
-            raise InputError(f"fisheye: {len(flags)} flags for {len(imgs)} images")
-        masks = [None] * len(imgs) if valid_masks is None else ([valid_masks] if single else list(valid_masks))
+    def _extract_thresholds(self, imgs, flags, masks, thresholds, max_keypoints, nms_radius, border, batch_size):
         inf = self.inference
-        nr = inf.nms_radius if nms_radius is None else nms_radius
-        self.net.eval()
         out = []
         for i, (im, fl) in enumerate(zip(imgs, flags)):
-            t = to_float_image(im, f"images[{i}]")[0].cpu().numpy()
+            t = im[0].cpu().numpy()
             s = inf.fisheye_scale if fl else inf.perspective_scale
             x = torch.from_numpy(np.ascontiguousarray(upsample(t, s)))[None, None].to(self.device)
             fmap, score = self.net.dense(x)
@@ -187,21 +157,12 @@ class HybridAliked(nn.Module):
                 vm = torch.from_numpy((upsample(m, s) if s != 1.0 else m) > 0)[None].to(self.device)
             per = []
             for th in thresholds:
-                kp, sc = detect(score, max_keypoints, float(th), nr, inf.border, vm)[0]
+                kp, sc = detect(score, max_keypoints, th, nms_radius, border, vm)[0]
                 if inf.min_score > 0:
                     keep = sc >= inf.min_score
                     kp, sc = kp[keep], sc[keep]
                 desc = self.net.descriptors(fmap, [kp])[0]
                 kp = down_coords(kp, s) if s != 1.0 else kp
-                if as_tensors:
-                    per.append({"keypoints": kp, "scores": sc, "descriptors": desc})
-                else:
-                    per.append(
-                        {
-                            "keypoints": kp.cpu().numpy().astype(np.float32),
-                            "scores": sc.cpu().numpy().astype(np.float32),
-                            "descriptors": desc.cpu().numpy().astype(np.float32),
-                        }
-                    )
+                per.append((kp, sc, desc))
             out.append(per)
         return out

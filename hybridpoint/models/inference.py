@@ -1,4 +1,6 @@
-"""Inference API: ``HybridPoint.load(path).extract(images)`` -> keypoints, scores, descriptors.
+"""The paper's model family (``hybridpoint``): ``HybridPoint``, the ``Extractor`` contract
+(models/extractor.py) over a ``HybridPointNet``. ``HybridPoint.load(path).extract(images)``
+-> keypoints, scores, descriptors, for a checkpoint of any family.
 
 Checkpoint format (docs/architecture.md): ``torch.save({"format":
 "hybridpoint-checkpoint", "version": 1, "model_config": ModelConfig as a dict,
@@ -10,11 +12,10 @@ training state), and accepts state dicts saved from a DDP (``module.``) or
 from __future__ import annotations
 
 import copy
-import pickle
-import warnings
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -29,6 +30,7 @@ from .checkpoint import (  # noqa: F401  (CHECKPOINT_*, shipped_checkpoint: re-e
     strip_prefixes,
     to_float_image,
 )
+from .extractor import PAPER_FAMILY, Extractor, read_checkpoint, register_family  # noqa: F401  (read_checkpoint: re-exported)
 from .net import HybridPointNet, build_model
 from .postprocess import logits_to_heatmap, sample_descriptors, select_keypoints
 from .presets import CELL, ModelConfig, model_config
@@ -45,83 +47,51 @@ def checkpoint_dict(net: HybridPointNet, **extra) -> dict:
     }
 
 
-def read_checkpoint(path: str | Path, trusted: bool = False) -> dict:
-    """torch.load a checkpoint onto the CPU and check its format; InputError if it is not one.
+@dataclass
+class PaperInference:
+    """How a paper-family model is applied (``HybridPoint.extract``'s defaults). Its checkpoints
+    store none of it: a loaded model starts at these defaults (SuperPoint's NMS radius and
+    threshold), and ``use_defaults`` / ``configure`` change them."""
 
-    Loads with ``weights_only=True`` (tensors, numbers, strings, containers: what our
-    checkpoints hold) unless ``trusted``, which allows any pickled object.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: checkpoint not found")
-    try:
-        with warnings.catch_warnings():  # torch's notes on the pickle protocol: not for the user
-            warnings.simplefilter("ignore")
-            ckpt = torch.load(path, map_location="cpu", weights_only=not trusted)
-    except pickle.UnpicklingError as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise InputError(
-            f"{path}: cannot read checkpoint ({first}); if it comes from a trusted source, load with trusted=True"
-        ) from None
-    except (RuntimeError, EOFError, OSError) as e:
-        raise InputError(
-            f"{path}: not a readable torch checkpoint ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
-        ) from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(f"{path}: not a hybridpoint checkpoint (expected format {CHECKPOINT_FORMAT!r})")
-    if ckpt.get("version") != CHECKPOINT_VERSION:
-        raise InputError(
-            f"{path}: checkpoint version {ckpt.get('version')!r} is not supported (expected {CHECKPOINT_VERSION})"
-        )
-    for key in ("model_config", "model"):
-        if not isinstance(ckpt.get(key), dict):
-            raise InputError(f"{path}: checkpoint has no {key!r} dict")
-    return ckpt
+    nms_radius: int = 4  # NMS radius in pixels
+    threshold: float = 0.015  # detection threshold on the heatmap
+    border: int = 4  # no keypoint closer than this to the image border
+    min_score: float = 0.0  # keypoints of lower score are dropped after detection (0 = none)
 
 
-class HybridPoint(nn.Module):
-    """A HybridPointNet with loading, saving and keypoint extraction.
+@register_family(PAPER_FAMILY)
+class HybridPoint(Extractor):
+    """The paper's family (``model_config`` without a ``family`` key): a HybridPointNet with
+    loading, saving and keypoint extraction (the ``Extractor`` contract, models/extractor.py).
+
+    ``fisheye=``: checked (one bool, or one per image) and otherwise without effect: the
+    paper's network is trained on both domains at their own resolution and applied to both
+    the same way, so fisheye and perspective images take the same path (``METHOD@S`` in
+    the evaluation upsamples any method's fisheye image). The threshold, NMS radius and
+    border default to ``inference`` (``PaperInference``: 0.015, 4, 4).
 
     Example::
 
         model = HybridPoint.load("run/checkpoint.pt", device="cuda")
-        feats = model.extract([img0, img1], max_keypoints=1000)   # uint8 (H, W) arrays
-        feats[0]["keypoints"], feats[0]["scores"], feats[0]["descriptors"]
+        f0, f1 = model.extract([img0, img1], max_keypoints=1000)   # uint8 (H, W) arrays
+        f0["keypoints"], f0["scores"], f0["descriptors"]
     """
 
-    def __init__(self, net: HybridPointNet | str | ModelConfig | dict = "paper"):
+    def __init__(self, net: HybridPointNet | str | ModelConfig | dict = "paper", inference=None):
         super().__init__()
         self.net = net if isinstance(net, HybridPointNet) else build_model(net)
-
-    @property
-    def config(self) -> ModelConfig:
-        return self.net.config
-
-    @property
-    def device(self) -> torch.device:
-        return next(self.net.parameters()).device
+        self.inference = _paper_inference(inference)
 
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
         return self.net(images)
 
     # -- checkpoints -----------------------------------------------------------
     @classmethod
-    def load(cls, path: str | Path | None = None, device=None, trusted: bool = False) -> HybridPoint:
-        """Load a checkpoint (a model checkpoint or a full training checkpoint), in eval mode.
-
-        ``path`` None: the shipped model (``shipped_checkpoint()``, models/README.md). A
-        checkpoint of the ``aliked`` family comes back as a ``HybridAliked``, which has the
-        same ``extract`` (plus ``fisheye=`` flags).
-        """
-        if path is None:
-            path = shipped_checkpoint()
-        ckpt = read_checkpoint(path, trusted=trusted)
-        if ckpt["model_config"].get("family") == "aliked":
-            from .hybrid_aliked import HybridAliked
-
-            return HybridAliked.from_checkpoint(ckpt, path, device=device)
+    def from_checkpoint(cls, ckpt: dict, path: str | Path, device=None) -> Extractor:
+        mc = dict(ckpt["model_config"])
+        mc.pop("family", None)  # the paper's family, named or not (Extractor.load dispatched on it)
         try:
-            cfg = model_config(ckpt["model_config"])
+            cfg = model_config(mc)
         except InputError as e:
             raise InputError(f"{path}: {e}") from None
         net = HybridPointNet(cfg)
@@ -142,60 +112,30 @@ class HybridPoint(nn.Module):
         model = cls(net).eval()
         return model.to(device) if device is not None else model
 
-    def save(self, path: str | Path, **extra) -> None:
-        """Write a checkpoint atomically (``extra``: more top-level keys)."""
-        save_checkpoint(checkpoint_dict(self.net, **extra), path)
+    def checkpoint_dict(self, **extra) -> dict:
+        return checkpoint_dict(self.net, **extra)
+
+    def describe_inference(self) -> dict:
+        """NMS radius and threshold (the evaluation's cache key has always held these two), plus
+        any other setting changed from its default."""
+        d = dataclasses.asdict(self.inference)
+        default = dataclasses.asdict(PaperInference())
+        return {k: v for k, v in d.items() if k in ("nms_radius", "threshold") or v != default[k]}
 
     # -- extraction ------------------------------------------------------------
-    @torch.inference_mode()
-    def extract(
-        self,
-        images,
-        max_keypoints: int | None = 1000,
-        nms_radius: int = 4,
-        threshold: float = 0.015,
-        border: int = 4,
-        valid_masks=None,
-        batch_size: int = 16,
-        as_tensors: bool = False,
-    ) -> list[dict]:
-        """Detect and describe keypoints.
-
-        Args:
-            images: a uint8 (or float in [0, 1]) numpy (H, W) image, a list of them
-                (sizes may differ), or a float tensor (B, 1, H, W) in [0, 1]. Any size:
-                each image is padded (edge replication) to a multiple of 8, and nothing
-                is detected in the padding.
-            max_keypoints, nms_radius, threshold, border: see
-                ``postprocess.select_keypoints`` (max_keypoints None: all).
-            valid_masks: optional (H, W) bool per image (a list, one array, or a
-                (B, H, W) tensor): detect only where True (e.g. a fisheye circle).
-            batch_size: images per forward pass; images are batched with others of the
-                same padded size, so results do not depend on batching.
-            as_tensors: return torch tensors on the model's device instead of numpy.
-
-        Returns:
-            One dict per image: ``keypoints`` (N, 2) float32 (x, y) pixels (design.md
-            convention), ``scores`` (N,) float32 by descending score, ``descriptors``
-            (N, D) float32 unit rows.
-        """
-        imgs, masks = self._inputs(images, valid_masks)
-        was_training = self.net.training
-        self.net.eval()
-        try:
-            results: list[dict | None] = [None] * len(imgs)
-            groups: dict[tuple[int, int], list[int]] = {}
-            for i, t in enumerate(imgs):
-                groups.setdefault(_padded(t.shape[-2:]), []).append(i)
-            for (hp, wp), idx in groups.items():
-                for s in range(0, len(idx), batch_size):
-                    chunk = idx[s : s + batch_size]
-                    self._extract_batch(
-                        imgs, masks, chunk, (hp, wp), results, max_keypoints, nms_radius, threshold, border, as_tensors
-                    )
-        finally:
-            self.net.train(was_training)
-        return results  # type: ignore[return-value]
+    def _extract_thresholds(self, imgs, flags, masks, thresholds, max_keypoints, nms_radius, border, batch_size):
+        # images are batched with others of the same padded size, so results do not depend on batching
+        results: list = [None] * len(imgs)
+        groups: dict[tuple[int, int], list[int]] = {}
+        for i, t in enumerate(imgs):
+            groups.setdefault(_padded(t.shape[-2:]), []).append(i)
+        for (hp, wp), idx in groups.items():
+            for s in range(0, len(idx), batch_size):
+                chunk = idx[s : s + batch_size]
+                self._extract_batch(
+                    imgs, masks, chunk, (hp, wp), results, thresholds, max_keypoints, nms_radius, border
+                )
+        return results
 
     def _inference_net(self) -> nn.Module:
         """The network ``extract`` runs: a copy of ``self.net`` with every batch norm folded
@@ -223,36 +163,7 @@ class HybridPoint(nn.Module):
         self.__dict__["_inference_cache"] = (key, net)
         return net
 
-    def _inputs(self, images, valid_masks):
-        if isinstance(images, torch.Tensor) and images.ndim == 4:
-            if images.shape[1] != 1:
-                raise InputError(f"images: expected (B, 1, H, W), got {tuple(images.shape)}")
-            imgs = [to_float_image(images[i], f"images[{i}]") for i in range(images.shape[0])]
-        elif isinstance(images, (list, tuple)):
-            imgs = [to_float_image(im, f"images[{i}]") for i, im in enumerate(images)]
-        else:
-            imgs = [to_float_image(images, "image")]
-        if valid_masks is None:
-            masks = [None] * len(imgs)
-        else:
-            if isinstance(valid_masks, (np.ndarray, torch.Tensor)) and valid_masks.ndim == 2:
-                valid_masks = [valid_masks]
-            masks = [
-                torch.as_tensor(np.asarray(m) if not isinstance(m, torch.Tensor) else m).to(torch.bool)
-                for m in valid_masks
-            ]
-            if len(masks) != len(imgs):
-                raise InputError(f"valid_masks: {len(masks)} masks for {len(imgs)} images")
-            for i, (m, t) in enumerate(zip(masks, imgs)):
-                if tuple(m.shape) != tuple(t.shape[-2:]):
-                    raise InputError(
-                        f"valid_masks[{i}]: shape {tuple(m.shape)} differs from the image's {tuple(t.shape[-2:])}"
-                    )
-        return imgs, masks
-
-    def _extract_batch(
-        self, imgs, masks, chunk, padded, results, max_keypoints, nms_radius, threshold, border, as_tensors
-    ):
+    def _extract_batch(self, imgs, masks, chunk, padded, results, thresholds, max_keypoints, nms_radius, border):
         hp, wp = padded
         dev = self.device
         batch, valid, sizes = [], torch.zeros((len(chunk), hp, wp), dtype=torch.bool), []
@@ -266,19 +177,19 @@ class HybridPoint(nn.Module):
         x = torch.stack(batch).to(dev)
         out = self._inference_net()(x)
         heat = logits_to_heatmap(out["logits"])
-        picked = select_keypoints(heat, threshold, max_keypoints, nms_radius, border, valid.to(dev), sizes)
-        descs = sample_descriptors(out["descriptors"], [k for k, _ in picked])
+        valid = valid.to(dev)
+        min_score = self.inference.min_score
+        per_image: list[list] = [[] for _ in chunk]
+        for th in thresholds:
+            picked = select_keypoints(heat, th, max_keypoints, nms_radius, border, valid, sizes)
+            if min_score > 0:
+                picked = [(kp[sc >= min_score], sc[sc >= min_score]) for kp, sc in picked]
+            descs = sample_descriptors(out["descriptors"], [k for k, _ in picked])
+            for j in range(len(chunk)):
+                kp, sc = picked[j]
+                per_image[j].append((kp, sc, descs[j]))
         for j, i in enumerate(chunk):
-            kp, sc = picked[j]
-            d = descs[j].float()
-            if as_tensors:
-                results[i] = {"keypoints": kp, "scores": sc.float(), "descriptors": d}
-            else:
-                results[i] = {
-                    "keypoints": kp.cpu().numpy().astype(np.float32),
-                    "scores": sc.float().cpu().numpy(),
-                    "descriptors": d.cpu().numpy().astype(np.float32),
-                }
+            results[i] = per_image[j]
 
 
 def fold_batch_norm(module: nn.Module) -> nn.Module:
@@ -303,6 +214,16 @@ def fold_batch_norm(module: nn.Module) -> nn.Module:
                 seq._modules[a] = fuse_conv_bn_eval(conv, bn)
                 seq._modules[b] = nn.Identity()
     return module
+
+
+def _paper_inference(d) -> PaperInference:
+    if isinstance(d, PaperInference):
+        return d
+    d = dict(d or {})
+    known = {f.name for f in dataclasses.fields(PaperInference)}
+    if set(d) - known:
+        raise InputError(f"inference config: unknown keys {sorted(set(d) - known)}")
+    return PaperInference(**d)
 
 
 def _version(t: torch.Tensor) -> int:

@@ -36,9 +36,8 @@ def _min_chebyshev(kp):
 
 def test_extract_properties(model):
     img = _checkerboard(61, 77)
-    res = model.extract(img, max_keypoints=40, nms_radius=3, threshold=0.0, border=4)
-    assert len(res) == 1
-    r = res[0]
+    r = model.extract(img, max_keypoints=40, nms_radius=3, threshold=0.0, border=4)
+    assert isinstance(r, dict)  # one image: one dict (a list of images: a list of dicts)
     kp, sc, de = r["keypoints"], r["scores"], r["descriptors"]
     assert (
         kp.dtype == np.float32
@@ -52,13 +51,13 @@ def test_extract_properties(model):
     assert kp[:, 0].min() >= 4 and kp[:, 0].max() <= 77 - 5 and kp[:, 1].min() >= 4 and kp[:, 1].max() <= 61 - 5
     np.testing.assert_allclose(np.linalg.norm(de, axis=1), 1, atol=1e-5)
     # a threshold above every score gives nothing, with the right shapes
-    none = model.extract(img, threshold=0.999)[0]
+    none = model.extract(img, threshold=0.999)
     assert none["keypoints"].shape == (0, 2) and none["descriptors"].shape == (0, 64)
 
 
 def test_extract_scores_are_the_heatmap(model):
     img = _checkerboard(48, 64)
-    r = model.extract(img, max_keypoints=None, nms_radius=0, threshold=0.0, border=0)[0]
+    r = model.extract(img, max_keypoints=None, nms_radius=0, threshold=0.0, border=0)
     assert len(r["scores"]) == 48 * 64
     with torch.no_grad():
         logits = model(torch.from_numpy(img.astype(np.float32) / 255)[None, None])["logits"]
@@ -76,7 +75,7 @@ def test_batching_and_inputs_agree(model):
     ]
     kw = dict(max_keypoints=30, nms_radius=2, threshold=0.0)
     together = model.extract(imgs, batch_size=2, **kw)
-    alone = [model.extract(im, **kw)[0] for im in imgs]
+    alone = [model.extract(im, **kw) for im in imgs]
     as_tensor = model.extract(torch.from_numpy(np.stack([imgs[0], imgs[2]]).astype(np.float32) / 255)[:, None], **kw)
     for a, b in zip(together, alone):
         np.testing.assert_array_equal(a["keypoints"], b["keypoints"])
@@ -86,7 +85,7 @@ def test_batching_and_inputs_agree(model):
     # image 1 is 33x45: keypoints stay inside it
     k1 = together[1]["keypoints"]
     assert k1[:, 0].max() <= 45 - 5 and k1[:, 1].max() <= 33 - 5
-    t = model.extract(imgs[0], as_tensors=True, **kw)[0]
+    t = model.extract(imgs[0], as_tensors=True, **kw)
     assert isinstance(t["keypoints"], torch.Tensor)
 
 
@@ -94,7 +93,7 @@ def test_valid_mask_restricts_detections(model):
     img = _checkerboard(64, 64)
     mask = np.zeros((64, 64), bool)
     mask[:, 32:] = True
-    kp = model.extract(img, threshold=0.0, valid_masks=[mask])[0]["keypoints"]
+    kp = model.extract(img, threshold=0.0, valid_masks=[mask])["keypoints"]
     assert len(kp) > 0 and kp[:, 0].min() >= 32
     with pytest.raises(InputError, match="valid_masks"):
         model.extract(img, valid_masks=[mask[:10]])
@@ -109,15 +108,15 @@ def test_save_load_round_trip(tmp_path, model):
     loaded = HybridPoint.load(path)
     assert loaded.config == model.config and not loaded.training
     a, b = model.extract(img, threshold=0.0), loaded.extract(img, threshold=0.0)
-    np.testing.assert_array_equal(a[0]["keypoints"], b[0]["keypoints"])
-    np.testing.assert_array_equal(a[0]["descriptors"], b[0]["descriptors"])
+    np.testing.assert_array_equal(a["keypoints"], b["keypoints"])
+    np.testing.assert_array_equal(a["descriptors"], b["descriptors"])
     # a full training checkpoint with a DDP-wrapped state dict and extra keys also loads
     net = model.net
     ckpt = checkpoint_dict(net, optimizer={"lr": 1e-3}, step=7, rng=torch.get_rng_state())
     ckpt["model"] = {"module." + k: v for k, v in ckpt["model"].items()}
     torch.save(ckpt, tmp_path / "train.pt")
     c = HybridPoint.load(tmp_path / "train.pt").extract(img, threshold=0.0)
-    np.testing.assert_array_equal(a[0]["keypoints"], c[0]["keypoints"])
+    np.testing.assert_array_equal(a["keypoints"], c["keypoints"])
 
 
 def test_load_errors(tmp_path):
@@ -163,10 +162,10 @@ def test_inference_copy_folds_batch_norm_and_follows_weight_changes():
         torch.testing.assert_close(got[k], ref[k], rtol=1e-4, atol=1e-5)
     img = _checkerboard(40, 48)
     kw = dict(max_keypoints=None, nms_radius=0, threshold=0.0, border=0)
-    before = m.extract(img, **kw)[0]
+    before = m.extract(img, **kw)
     with torch.no_grad():  # an in-place update, as an optimiser step does
         m.net.detector.out.bias[:64] += torch.linspace(-2, 2, 64)
-    after = m.extract(img, **kw)[0]
+    after = m.extract(img, **kw)
     with torch.no_grad():
         prob = torch.softmax(m(torch.from_numpy(img.astype(np.float32) / 255)[None, None])["logits"], 1)[0, :64]
     assert not np.allclose(before["scores"], after["scores"])
