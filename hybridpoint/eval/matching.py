@@ -22,7 +22,6 @@ LightGlue's match confidence, and for ``mnn`` / ``ratio`` ``1 - d_nearest / d_se
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -230,12 +229,12 @@ def parse_K(text: str) -> np.ndarray:
 def apply_overrides(method, spec, fisheye_scale: float | None = None, threshold: float | None = None):
     """``method`` (built from ``spec``) with the checkpoint's inference rule overridden; returns it.
 
-    aliked family (the model has ``inference``): ``inference.fisheye_scale`` and the rule's
-    score threshold replaced: ``inference.min_score`` where the checkpoint holds a calibrated
-    one (its detection threshold at the calibration's floor, as the shipped model), else
-    ``inference.threshold``. Paper family: the threshold is the method's
-    ``MethodConfig.threshold``; it has no fisheye rule, so ``fisheye_scale`` is refused
-    (``--method ours@S`` upsamples its fisheye image). Other methods, and a fisheye scale
+    The model's ``inference`` settings (models/extractor.py) are replaced: the rule's score
+    threshold, ``inference.min_score`` where the checkpoint holds a calibrated one (its
+    detection threshold at the calibration's floor, as the shipped model), else
+    ``inference.threshold``; and ``inference.fisheye_scale`` where the family has a fisheye
+    rule (the aliked family). The paper's family has none, so ``fisheye_scale`` is refused
+    for it (``--method ours@S`` upsamples its fisheye image). Other methods, and a fisheye scale
     on top of ``METHOD@S`` / ``METHOD@rect``, are refused.
     """
     from ..io import InputError
@@ -258,18 +257,15 @@ def apply_overrides(method, spec, fisheye_scale: float | None = None, threshold:
         raise InputError(
             f"--fisheye-scale: --method {spec.label} sets the fisheye image's scale already; give one of them"
         )
-    inference = getattr(target.model, "inference", None)
-    if inference is not None:
-        key = "min_score" if inference.min_score > 0 else "threshold"  # the threshold the rule applies
-        changes = {"fisheye_scale": fisheye_scale, key: threshold}
-        target.model.inference = dataclasses.replace(inference, **{k: v for k, v in changes.items() if v is not None})
-        return method
-    if fisheye_scale is not None:
+    model = target.model  # the extractor contract (models/extractor.py), whatever its family
+    if fisheye_scale is not None and not model.fisheye_rule:
         raise InputError(
             f"--fisheye-scale: {target.checkpoint} is a paper-family checkpoint, which has no fisheye rule to override "
             "(METHOD@S upsamples any method's fisheye image by S, e.g. --method ours@2 with --checkpoint)"
         )
-    target.cfg = dataclasses.replace(target.cfg, threshold=threshold)
+    key = "min_score" if model.inference.min_score > 0 else "threshold"  # the threshold the rule applies
+    changes = {"fisheye_scale": fisheye_scale, key: threshold}
+    model.configure(**{k: v for k, v in changes.items() if v is not None})
     return method
 
 

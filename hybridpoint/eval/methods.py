@@ -12,7 +12,6 @@ budget because the budget is applied after restricting to the shared region.
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.util
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -111,12 +110,15 @@ class OpenCVMethod(Method):
 
 
 class HybridPointMethod(Method):
-    """A HybridPoint checkpoint: ours (the shipped model by default), any trained one, or
-    the perspective-only ``superpoint`` preset model.
+    """A HybridPoint checkpoint of any model family: ours (the shipped model by default), any
+    trained one, or the perspective-only ``superpoint`` preset model.
 
-    For an ``aliked``-family checkpoint (the shipped model) the checkpoint's own inference
-    settings apply (fisheye upsampling, threshold, NMS); ``nms_radius`` and ``threshold``
-    of the config apply to the paper's cell-based models.
+    Only the extractor contract (models/extractor.py) is used, never the family's name: the
+    config's ``nms_radius`` and ``threshold`` are ``use_defaults`` (they set a family whose
+    checkpoints store no inference settings, the paper's; a checkpoint that stores its
+    rule, the aliked family's, keeps it), the calibration's ``threshold_grid`` and
+    ``floor`` are the model's, and under ``detect_floor`` the model's score filter
+    (``min_score``) is off, as the calibration filters the floor's features itself.
     """
 
     binary = False
@@ -128,7 +130,7 @@ class HybridPointMethod(Method):
         cfg: MethodConfig | None = None,
         published: str | None = None,
     ):
-        from ..models import HybridPoint, shipped_checkpoint
+        from ..models import Extractor, shipped_checkpoint
 
         self.cfg = cfg or MethodConfig()
         self.name = name
@@ -141,13 +143,13 @@ class HybridPointMethod(Method):
             self.checkpoint = Path(checkpoint) if checkpoint else shipped_checkpoint()
             if not self.checkpoint.is_file():
                 raise InputError(f"{self.checkpoint}: checkpoint not found (method {name})")
-            self.model = HybridPoint.load(self.checkpoint, device=torch_device(self.cfg.device))
+            self.model = Extractor.load(self.checkpoint, device=torch_device(self.cfg.device))
         self._sha = sha256_file(self.checkpoint)
-        self.family = getattr(self.model.config, "family", "hybridpoint")
-        if self.family == "aliked":
-            self.threshold_grid, self.floor = ALIKED_THRESHOLDS, ALIKED_FLOOR
-            if self.cfg.detect_floor:  # the calibration filters the floor's features by score itself
-                self.model.inference = dataclasses.replace(self.model.inference, min_score=0.0)
+        self.family = self.model.family  # for the results' reader (lightglue.py, protocol.py)
+        self.model.use_defaults(nms_radius=self.cfg.nms_radius, threshold=self.cfg.threshold)
+        self.threshold_grid, self.floor = self.model.threshold_grid, self.model.floor
+        if self.cfg.detect_floor and self.floor is not None:  # the calibration filters by score itself
+            self.model.configure(min_score=0.0)
 
     @staticmethod
     def _shipped_inference():
@@ -166,22 +168,13 @@ class HybridPointMethod(Method):
         self, images: list[np.ndarray], fisheye: list[bool] | None = None, cameras: list | None = None
     ) -> list[Features]:
         images = [_check_image(im) for im in images]
-        if self.family == "aliked":
-            res = self.model.extract(
-                images,
-                max_keypoints=self.cfg.max_keypoints,
-                fisheye=list(fisheye or [False] * len(images)),
-                threshold=self.floor if self.cfg.detect_floor else None,
-            )
-        else:
-            # HybridPoint.extract batches images of equal (padded) size itself
-            res = self.model.extract(
-                images,
-                max_keypoints=self.cfg.max_keypoints,
-                nms_radius=self.cfg.nms_radius,
-                threshold=self.cfg.threshold,
-                batch_size=max(self.cfg.batch_size, 1),
-            )
+        res = self.model.extract(
+            images,
+            fisheye=list(fisheye or [False] * len(images)),
+            max_keypoints=self.cfg.max_keypoints,
+            threshold=self.floor if self.cfg.detect_floor and self.floor is not None else None,
+            batch_size=max(self.cfg.batch_size, 1),
+        )
         return [
             sort_by_score(
                 _to_numpy(r["keypoints"]),
@@ -198,13 +191,10 @@ class HybridPointMethod(Method):
             "checkpoint": str(self.checkpoint),
             "sha256": self._sha,
             "max_keypoints": self.cfg.max_keypoints,
+            **self.model.describe_inference(),
         }
-        if self.family == "aliked":
-            d["inference"] = dataclasses.asdict(self.model.inference)
-            if self.cfg.detect_floor:
-                d["detect_floor"] = self.floor
-        else:
-            d.update(nms_radius=self.cfg.nms_radius, threshold=self.cfg.threshold)
+        if self.cfg.detect_floor and self.floor is not None:
+            d["detect_floor"] = self.floor
         return d
 
 
@@ -495,8 +485,8 @@ def build_method(spec: MethodSpec, cfg: MethodConfig | None = None) -> Method:
     if "fisheye_scale" in spec.extra:
         inner = MethodSpec(spec.extra["base"], spec.kind, spec.checkpoint)
         base = build_method(inner, cfg)
-        if isinstance(base, HybridPointMethod) and base.family == "aliked":  # its own upsampling, set to the scale
-            base.model.inference = dataclasses.replace(base.model.inference, fisheye_scale=spec.extra["fisheye_scale"])
+        if isinstance(base, HybridPointMethod) and base.model.fisheye_rule:  # its own upsampling, set to the scale
+            base.model.configure(fisheye_scale=spec.extra["fisheye_scale"])
             base.name = spec.label
             return base
         return FisheyeScaled(base, spec.extra["fisheye_scale"], spec.label)

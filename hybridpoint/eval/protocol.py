@@ -46,7 +46,7 @@ from ..io import InputError, read_json, remove_temps, write_json_atomic, write_t
 from . import metrics
 from .base import Features, MethodConfig
 from .evaluate import FeatureCache, _group_order, _json_safe, axis_group, chunk_images, view_mapping
-from .methods import METHOD_KINDS, MethodSpec, build_method, parse_methods
+from .methods import METHOD_KINDS, HybridPointMethod, MethodSpec, build_method, parse_methods
 
 ROT_AUC = (0.25, 0.5, 1.0)  # degrees
 REFERENCE = "sift@1"  # the variant whose correct matches set the calibration's floor
@@ -75,6 +75,12 @@ class ProtocolConfig:
     # pairs; the calibration's SIFT reference is matched with mnn under lightglue, which has no SIFT weights)
     matcher: str = "mnn"
     method: MethodConfig = field(default_factory=lambda: MethodConfig(detect_floor=True))
+
+
+def _has_fisheye_rule(method) -> bool:
+    """Whether ``method`` is a checkpoint whose family applies its own fisheye rule (models/extractor.py),
+    the aliked family's: a rule ``METHOD@S:T`` of ``--extra`` sets that rule's scale and threshold."""
+    return isinstance(method, HybridPointMethod) and method.model.fisheye_rule
 
 
 def location_of(source_id: str) -> str:
@@ -416,9 +422,9 @@ def evaluate(set_dirs, out_dir: str | Path, calibration: str | Path, cfg: Protoc
             if spec.kind in ("ours", "start") and "rect_scale" not in spec.extra:
                 # the checkpoint's own rule: extracted at its detection threshold, no floor, no score filter
                 method = build_method(spec, dataclasses.replace(cfg.method, detect_floor=False))
-                if getattr(method, "family", "") == "aliked":
-                    method.model.inference = dataclasses.replace(method.model.inference, threshold=t, min_score=0.0)
-            if method is None or getattr(method, "family", "") != "aliked":
+                if _has_fisheye_rule(method):
+                    method.model.configure(threshold=t, min_score=0.0)
+            if method is None or not _has_fisheye_rule(method):
                 raise InputError(f"--extra: {tok}: only an aliked-family checkpoint (or start) takes a rule VARIANT:T")
             spec = MethodSpec(f"{spec.label}:rule{t:g}", spec.kind, spec.checkpoint, {**spec.extra, "rule": t})
             method.name = spec.label

@@ -279,7 +279,7 @@ def test_detection_threshold_of_a_paper_family_checkpoint(small_pair, tmp_path, 
     ckpt = tmp_path / "tiny.pt"
     HybridPoint(build_model("tiny")).save(ckpt)
     model = HybridPoint.load(ckpt)
-    assert not hasattr(model, "inference")
+    assert not model.fisheye_rule and not model.stores_inference  # no fisheye rule, no settings in the file
     _, fe, persp = small_pair
     # as hybrid-eval's HybridPointMethod runs it (MethodConfig: cap 5000, NMS radius 4, threshold 0.015);
     # T: the median score at the default threshold (an untrained heatmap is flat near 1/65), so
