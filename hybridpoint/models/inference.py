@@ -65,9 +65,9 @@ class HybridPoint(Extractor):
     loading, saving and keypoint extraction (the ``Extractor`` contract, models/extractor.py).
 
     ``fisheye=``: checked (one bool, or one per image) and otherwise without effect: the
-    paper's network is trained on both domains at their own resolution and applied to both
-    the same way, so fisheye and perspective images take the same path (``METHOD@S`` in
-    the evaluation upsamples any method's fisheye image). The threshold, NMS radius and
+    paper's family has no fisheye-specific inference step (one network for both domains,
+    each image at its own resolution), so fisheye and perspective images take the same
+    path (``METHOD@S`` in the evaluation upsamples any method's fisheye image). The threshold, NMS radius and
     border default to ``inference`` (``PaperInference``: 0.015, 4, 4).
 
     Example::
