@@ -141,7 +141,7 @@ def test_paper_family_checks_and_ignores_fisheye_flags(pair, paper_ckpt):
 
 
 def test_aliked_fisheye_flag_is_its_rule_against_the_network_run_directly(pair, shipped):
-    """The shipped model's extract equals its network run by hand: the image upsampled by the
+    """The shipped model's extract equals its network run by hand (dense maps): the image upsampled by the
     checkpoint's fisheye_scale, the score map's detections at the threshold, the refined-score
     filter, descriptors at the detections, and the keypoints mapped back to the input."""
     inf = shipped.inference
@@ -158,9 +158,11 @@ def test_aliked_fisheye_flag_is_its_rule_against_the_network_run_directly(pair, 
             kp, sc = kp[keep], sc[keep]
             desc = shipped.net.descriptors(fmap, [kp])[0]
         kp = down_coords(kp, s) if s != 1.0 else kp
-        np.testing.assert_array_equal(got["keypoints"], kp.numpy().astype(np.float32))
-        np.testing.assert_array_equal(got["scores"], sc.numpy())
-        np.testing.assert_array_equal(got["descriptors"], desc.numpy())
+        # extract reads the map through AlikedNet.features (the fast path): equal to rounding
+        assert got["keypoints"].shape == tuple(kp.shape)
+        np.testing.assert_allclose(got["keypoints"], kp.numpy(), atol=1e-4, rtol=0)
+        np.testing.assert_allclose(got["scores"], sc.numpy(), atol=1e-5, rtol=0)
+        np.testing.assert_allclose(got["descriptors"], desc.numpy(), atol=1e-5, rtol=0)
         h, w = fe.shape
         assert got["keypoints"][:, 0].max() <= w - 0.5 and got["keypoints"][:, 1].max() <= h - 0.5
 
