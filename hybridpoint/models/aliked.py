@@ -246,7 +246,10 @@ class FeatureField:
         )
         qx, qy = idx % wp, idx // wp
         first = self.parts[0][i]
-        cols = [first.reshape(first.shape[0], -1).index_select(1, idx)]
+        if first.is_contiguous():
+            cols = [first.reshape(first.shape[0], -1).index_select(1, idx)]
+        else:  # channels-last (inference on CPU): (H, W, C) in memory
+            cols = [first.permute(1, 2, 0).reshape(-1, first.shape[0]).index_select(0, idx).T]
         g = torch.stack([qx * (2.0 / (wp - 1)) - 1.0, qy * (2.0 / (hp - 1)) - 1.0], dim=-1).to(self.dtype)
         g = g.view(1, -1, 1, 2)
         for part in self.parts[1:]:
@@ -370,6 +373,24 @@ class AlikedNet(nn.Module):
     def descriptors(self, fmap, keypoints: list[torch.Tensor]) -> list[torch.Tensor]:
         """SDDH descriptors at ``keypoints`` from a feature map (B, dim, H, W) or a ``FeatureField``."""
         return self.desc_head(fmap, keypoints)
+
+
+def fold_batch_norm(net: AlikedNet) -> AlikedNet:
+    """Fold every encoder block's eval-mode batch norms into the convolution before them (in
+    place; the batch norm becomes an Identity), deformable ones included (their weight and
+    bias). conv(x) * g / sqrt(v + e) + (b - m g / sqrt(v + e)) is one convolution with
+    scaled weights and a bias: the same function up to float rounding, for inference."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for block in (net.block1, net.block2, net.block3, net.block4):
+        for c, b in (("conv1", "bn1"), ("conv2", "bn2")):
+            conv, bn = getattr(block, c), getattr(block, b)
+            if isinstance(conv, DeformableConv2d):
+                conv.regular_conv = fuse_conv_bn_eval(conv.regular_conv, bn)
+            else:
+                setattr(block, c, fuse_conv_bn_eval(conv, bn))
+            setattr(block, b, nn.Identity())
+    return net
 
 
 def refine_keypoints(

@@ -36,6 +36,7 @@ all; empty / None: the family is not calibrated), ``fisheye_rule`` (whether
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import pickle
 import warnings
@@ -148,6 +149,31 @@ class Extractor(nn.Module):
     @property
     def device(self) -> torch.device:
         return next(self.net.parameters()).device
+
+    def _inference_net(self) -> nn.Module:
+        """The network ``extract`` runs: a copy of ``self.net`` prepared by the family's
+        ``_prepare_inference`` (batch norms folded into the convolutions before them and, on
+        CPU, channels-last weights: pure speed-ups of the same function, equal up to float
+        rounding). The copy is rebuilt whenever a weight or buffer of ``self.net`` changes
+        (its storage, version counter or device), so training between calls,
+        ``load_state_dict`` or ``.to(device)`` are seen."""
+        tensors = [*self.net.parameters(), *self.net.buffers()]
+        key = tuple((t.data_ptr(), _version(t), str(t.device)) for t in tensors)
+        cached = self.__dict__.get("_inference_cache")  # in __dict__: not a submodule, not in state_dict
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        with torch.inference_mode(False), torch.no_grad():
+            net = self._prepare_inference(copy.deepcopy(self.net).eval())
+            for p in net.parameters():
+                p.requires_grad_(False)
+            if self.device.type == "cpu":
+                net = net.to(memory_format=torch.channels_last)
+        self.__dict__["_inference_cache"] = (key, net)
+        return net
+
+    def _prepare_inference(self, net: nn.Module) -> nn.Module:
+        """The family's inference form of a copy of its network (in eval mode); the identity here."""
+        return net
 
     # -- checkpoints -----------------------------------------------------------
     @classmethod
@@ -348,3 +374,10 @@ def _result(r: tuple, as_tensors: bool) -> dict:
         "scores": sc.float().cpu().numpy().astype(np.float32),
         "descriptors": desc.float().cpu().numpy().astype(np.float32),
     }
+
+
+def _version(t: torch.Tensor) -> int:
+    try:
+        return t._version
+    except RuntimeError:  # inference tensors (created under inference_mode) keep no version counter
+        return -1

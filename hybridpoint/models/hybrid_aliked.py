@@ -24,7 +24,7 @@ import torch
 
 from ..geometry.warp import down_coords, upsample
 from ..io import InputError
-from .aliked import FAMILY, AlikedNet, aliked_config, detect
+from .aliked import FAMILY, AlikedNet, aliked_config, detect, fold_batch_norm
 from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint, strip_prefixes
 from .extractor import Extractor, register_family
 
@@ -143,14 +143,19 @@ class HybridAliked(Extractor):
         model = cls(net, inference).eval()
         return model.to(device) if device is not None else model
 
+    def _prepare_inference(self, net: AlikedNet) -> AlikedNet:
+        """Batch norms folded (aliked.fold_batch_norm); channels-last weights on CPU come with the base class."""
+        return fold_batch_norm(net)
+
     def _extract_thresholds(self, imgs, flags, masks, thresholds, max_keypoints, nms_radius, border, batch_size):
         inf = self.inference
+        net = self._inference_net()
         out = []
         for i, (im, fl) in enumerate(zip(imgs, flags)):
             t = im[0].cpu().numpy()
             s = inf.fisheye_scale if fl else inf.perspective_scale
             x = torch.from_numpy(np.ascontiguousarray(upsample(t, s)))[None, None].to(self.device)
-            fmap, score = self.net.features(x)  # the feature map read at the keypoints only
+            fmap, score = net.features(x)  # the feature map read at the keypoints only
             vm = None
             if masks[i] is not None:
                 m = np.asarray(masks[i], dtype=np.uint8)
@@ -161,7 +166,7 @@ class HybridAliked(Extractor):
                 if inf.min_score > 0:
                     keep = sc >= inf.min_score
                     kp, sc = kp[keep], sc[keep]
-                desc = self.net.descriptors(fmap, [kp])[0]
+                desc = net.descriptors(fmap, [kp])[0]
                 kp = down_coords(kp, s) if s != 1.0 else kp
                 per.append((kp, sc, desc))
             out.append(per)

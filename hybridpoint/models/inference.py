@@ -11,7 +11,6 @@ training state), and accepts state dicts saved from a DDP (``module.``) or
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,31 +136,12 @@ class HybridPoint(Extractor):
                 )
         return results
 
-    def _inference_net(self) -> nn.Module:
-        """The network ``extract`` runs: a copy of ``self.net`` with every batch norm folded
-        into the convolution before it and, on CPU, channels-last weights.
-
-        Both are pure speed-ups of the same function (equal up to float rounding, ~1e-7 on
-        the outputs): on CPU the 640x640 forward of ``tiny`` is ~2.4x faster (channels-last
-        oneDNN convolutions for the narrow full-resolution layers; no separate batch-norm
-        passes, a fifth of its time), ``small`` ~1.6x, ``paper`` ~1.1x (compute-bound).
-        The copy is rebuilt whenever a weight or buffer of ``self.net`` changes (its
-        storage, version counter or device), so training between calls,
-        ``load_state_dict`` or ``.to(device)`` are seen.
-        """
-        tensors = [*self.net.parameters(), *self.net.buffers()]
-        key = tuple((t.data_ptr(), _version(t), str(t.device)) for t in tensors)
-        cached = self.__dict__.get("_inference_cache")  # in __dict__: not a submodule, not in state_dict
-        if cached is not None and cached[0] == key:
-            return cached[1]
-        with torch.inference_mode(False), torch.no_grad():
-            net = fold_batch_norm(copy.deepcopy(self.net).eval())
-            for p in net.parameters():
-                p.requires_grad_(False)
-            if self.device.type == "cpu":
-                net = net.to(memory_format=torch.channels_last)
-        self.__dict__["_inference_cache"] = (key, net)
-        return net
+    def _prepare_inference(self, net: nn.Module) -> nn.Module:
+        """Batch norms folded (channels-last weights on CPU come with the base class): on CPU
+        the 640x640 forward of ``tiny`` is ~2.4x faster (channels-last oneDNN convolutions for
+        the narrow full-resolution layers; no separate batch-norm passes, a fifth of its time),
+        ``small`` ~1.6x, ``paper`` ~1.1x (compute-bound)."""
+        return fold_batch_norm(net)
 
     def _extract_batch(self, imgs, masks, chunk, padded, results, thresholds, max_keypoints, nms_radius, border):
         hp, wp = padded
@@ -224,13 +204,6 @@ def _paper_inference(d) -> PaperInference:
     if set(d) - known:
         raise InputError(f"inference config: unknown keys {sorted(set(d) - known)}")
     return PaperInference(**d)
-
-
-def _version(t: torch.Tensor) -> int:
-    try:
-        return t._version
-    except RuntimeError:  # inference tensors (created under inference_mode) keep no version counter
-        return -1
 
 
 def _padded(hw) -> tuple[int, int]:

@@ -193,6 +193,7 @@ def test_fisheye_upsampling_maps_keypoints_back():
             return self.inner.parameters(recurse)
 
     m.net = Fake(m.net)
+    m._inference_net = lambda: m.net  # the fake as it is (no batch norms to fold)
     one = m.extract(img, max_keypoints=4, fisheye=False)["keypoints"]
     two = m.extract(img, max_keypoints=4, fisheye=True)["keypoints"]
     assert harris.max() > 0

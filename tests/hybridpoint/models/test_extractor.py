@@ -158,11 +158,15 @@ def test_aliked_fisheye_flag_is_its_rule_against_the_network_run_directly(pair, 
             kp, sc = kp[keep], sc[keep]
             desc = shipped.net.descriptors(fmap, [kp])[0]
         kp = down_coords(kp, s) if s != 1.0 else kp
-        # extract reads the map through AlikedNet.features (the fast path): equal to rounding
+        # extract runs the fast path (AlikedNet.features, batch norms folded, channels-last):
+        # the same keypoints to rounding, where two scores equal to rounding may swap places
         assert got["keypoints"].shape == tuple(kp.shape)
-        np.testing.assert_allclose(got["keypoints"], kp.numpy(), atol=1e-4, rtol=0)
-        np.testing.assert_allclose(got["scores"], sc.numpy(), atol=1e-5, rtol=0)
-        np.testing.assert_allclose(got["descriptors"], desc.numpy(), atol=1e-5, rtol=0)
+        d = np.linalg.norm(got["keypoints"][:, None] - kp.numpy()[None], axis=-1)
+        j = d.argmin(axis=1)
+        assert d[np.arange(len(j)), j].max() < 1e-4 and len(set(j.tolist())) == len(j)
+        assert (j != np.arange(len(j))).mean() < 0.02  # swaps of near-ties only
+        np.testing.assert_allclose(got["scores"], sc.numpy()[j], atol=5e-5, rtol=0)
+        np.testing.assert_allclose(got["descriptors"], desc.numpy()[j], atol=2e-5, rtol=0)
         h, w = fe.shape
         assert got["keypoints"][:, 0].max() <= w - 0.5 and got["keypoints"][:, 1].max() <= h - 0.5
 
