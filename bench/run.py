@@ -39,6 +39,7 @@ QUICK: dict[str, list[str]] = {
     "adaptation": ["--images", "2", "--size", "160", "--num-homographies", "20", "--repeats", "1"],
     "train_step": ["--presets", "tiny", "--size", "160", "--steps", "2"],
     "extract": ["--sizes", "320,480", "--threads", "1", "--repeat", "2"],
+    "finetune_step": ["--steps", "2"],
     "match": [
         "--size",
         "320",

@@ -34,6 +34,15 @@ rectified-views controls) is calibrated by the same rule on the validation pairs
 (``hybrid-eval --calibrate``, eval/protocol.py), then evaluated on the test pairs at that point
 and at fixed keypoint counts (``hybrid-eval --calibration``).
 
+The paper's ablation (unless ``--no-ablation``): the same fine-tuning recipe for 200 steps on
+hybrid views of the training locations, or on perspective-only views of them (120-degree
+pinhole images, planar homographies: configs/perspective-only-views.toml), seeds 0, 1, 2 each;
+every run calibrated on the validation pairs at its training scale (x2), then tested on the
+test pairs and the wide pairs (the test fisheye images with views sampled far off-axis,
+configs/wide-views.toml, so that over 60 pairs lie beyond 60 degrees); the difference of the
+two arms (seeds averaged per pair) with bootstrap intervals, overall and per view angle
+(``hybrid-eval --compare``).
+
 What ships (``--install``): the best on the validation locations of the candidates (the
 fine-tuned seeds or the ``--checkpoint`` files) and the untrained start run by its own
 calibrated rule; if that is the start, the published ALIKED-n16 weights ship with that rule.
@@ -114,6 +123,7 @@ def sizes(quick: bool) -> dict:
             rect="sift@rect",
             scales="1,2",
             rect_scales="1",
+            abl_seeds="0",
         )
     return dict(
         rot_o3d=12,
@@ -134,6 +144,7 @@ def sizes(quick: bool) -> dict:
         rect=RECT,
         scales="1,1.5,2,2.5",
         rect_scales="1,1.5,2",
+        abl_seeds="0,1,2",
     )
 
 
@@ -195,10 +206,12 @@ def perspective_only_sets(out: Path, train_cubes: Path, humus: Path | None, q: d
     return persp
 
 
-def eval_sets(out: Path, q: dict, test_panoramas: Path | None, log) -> tuple[list[Path], list[Path]]:
-    """The validation sets (Open3D locations) and the test sets (the other collections), one per camera."""
+def eval_sets(out: Path, q: dict, test_panoramas: Path | None, log) -> tuple[list[Path], list[Path], list[Path]]:
+    """The validation sets (Open3D locations), the test sets (the other collections), one per camera,
+    and the wide sets: the test sets' fisheye images again, with views sampled far off-axis
+    (configs/wide-views.toml), for the ablation's pairs beyond 60 degrees."""
     val_cubes = steps.link_locations(CUBES, q["val_locs"], out / "cubes-val")
-    val, test = [], []
+    val, test, wide = [], [], []
     for i, (n, cam) in enumerate(EVAL_CAMERAS.items()):
         if n in q["eval_cams"]:
             val.append(hybrid_set(val_cubes, out, f"val-{n}", cam, 301 + i, q["rot_val"], log))
@@ -216,7 +229,41 @@ def eval_sets(out: Path, q: dict, test_panoramas: Path | None, log) -> tuple[lis
         for j, (src, layout, tag) in enumerate(sources):
             name = f"test-{tag}-{n}" if tag else f"test-{n}"
             test.append(hybrid_set(src, out, name, cam, 401 + 10 * j + i, q["rot_test"], log, layout=layout))
-    return val, test
+            wide.append(
+                steps.shard_set(
+                    "sample-perspectives",
+                    out / f"fe-{name}",
+                    out / f"h-wide{name[4:]}",
+                    *("--k", 5, "--size", 320, "--seed", 501 + 10 * j + i),
+                    *("--config", REPO / "configs" / "wide-views.toml"),
+                    log=log,
+                )
+            )
+    return val, test, wide
+
+
+def training_sets(out: Path, q: dict, panoramas: Path | None, log) -> tuple[Path, Path | None, list[Path]]:
+    """The training locations' cube maps, the Humus folder (None at --quick) and the hybrid
+    training sets: per camera the Open3D set, then the Humus set (the order the shipped model saw)."""
+    train_cubes = steps.link_locations(CUBES, TRAIN_O3D, out / "cubes-train")
+    humus = None
+    if q["humus"]:
+        humus = panoramas or out / "panoramas"
+        if not (humus / "sources.json").is_file():
+            steps.run(
+                "python -m pipelines.fetch_panoramas",
+                humus,
+                log=log,
+                argv=[sys.executable, "-m", "pipelines.fetch_panoramas"],
+            )
+    sets = []
+    for i, (name, cam) in enumerate(TRAIN_CAMERAS.items()):
+        if name not in q["train_cams"]:
+            continue
+        sets.append(hybrid_set(train_cubes, out, f"train-{name}", cam, 1 + i, q["rot_o3d"], log))
+        if humus is not None:
+            sets.append(hybrid_set(humus, out, f"trainx-{name}", cam, 11 + i, q["rot_humus"], log))
+    return train_cubes, humus, sets
 
 
 def checkpoint_rule(ckpt: Path) -> str | None:
@@ -324,12 +371,17 @@ def shipped_record(label: str, source: Path | None) -> dict:
     multiple=True,
     metavar="[LABEL=]PATH",
     help="Evaluate this model (label 'ours' when none is given) instead of training one, e.g. the shipped "
-    "file; repeat to compare candidates (the best on validation is the one reported); no training data is made.",
+    "file; repeat to compare candidates (the best on validation is the one reported). The ablation is still "
+    "trained (--no-ablation leaves it out).",
 )
 @click.option(
     "--seeds", default="0", show_default=True, help="Training seeds, comma list (labels ours-sN when several)."
 )
-@click.option("--no-ablation", is_flag=True, help="Leave out the paper's ablation pair (hybrid vs perspective-only).")
+@click.option(
+    "--no-ablation",
+    is_flag=True,
+    help="Leave out the paper's ablation (hybrid vs perspective-only views, 200 steps, seeds 0,1,2).",
+)
 @click.option("--write-docs", is_flag=True, help="Rewrite docs/results.json and docs/results.md from this run's test.")
 @click.option(
     "--install",
@@ -374,9 +426,9 @@ def main(out, panoramas, test_panoramas, checkpoints, seeds, no_ablation, write_
             )
     else:
         test_panoramas = None
-    val_sets, test_sets = eval_sets(out, q, test_panoramas, log)
+    val_sets, test_sets, wide_sets = eval_sets(out, q, test_panoramas, log)
 
-    # 2. the models: the given checkpoint, or fine-tuned on the training sets (one run per seed)
+    # 2. the models: the given checkpoints, or fine-tuned on the training sets (one run per seed)
     models: dict[str, Path] = {}
     if checkpoints:
         models = parse_checkpoints(checkpoints)
@@ -385,32 +437,21 @@ def main(out, panoramas, test_panoramas, checkpoints, seeds, no_ablation, write_
                 print(f"pipeline: {path}: checkpoint not found", file=sys.stderr)
                 sys.exit(2)
     else:
-        train_cubes = steps.link_locations(CUBES, TRAIN_O3D, out / "cubes-train")
-        humus = None
-        if q["humus"]:
-            humus = panoramas or out / "panoramas"
-            if not (humus / "sources.json").is_file():
-                steps.run(
-                    "python -m pipelines.fetch_panoramas",
-                    humus,
-                    log=log,
-                    argv=[sys.executable, "-m", "pipelines.fetch_panoramas"],
-                )
-        train_sets = []  # per camera: the Open3D set, then the Humus set (the order the shipped model saw them)
-        for i, (name, cam) in enumerate(TRAIN_CAMERAS.items()):
-            if name not in q["train_cams"]:
-                continue
-            train_sets.append(hybrid_set(train_cubes, out, f"train-{name}", cam, 1 + i, q["rot_o3d"], log))
-            if humus is not None:
-                train_sets.append(hybrid_set(humus, out, f"trainx-{name}", cam, 11 + i, q["rot_humus"], log))
+        _, _, train_sets = training_sets(out, q, panoramas, log)
         for sd in seed_list:
             label = "ours" if len(seed_list) == 1 else f"ours-s{sd}"
             run_dir = out / ("ft-main" if sd == 0 else f"ft-main-s{sd}")
             models[label] = finetune(run_dir, train_sets, q["steps"], log, seed=sd)
-        if not no_ablation:
-            persp = perspective_only_sets(out, train_cubes, humus, q, log)
-            models[f"persp-only-{q['abl_steps']}"] = finetune(out / "abl-persp", persp, q["abl_steps"], log)
-            models[f"hybrid-{q['abl_steps']}"] = finetune(out / "abl-hybrid", train_sets, q["abl_steps"], log)
+    # the paper's ablation: hybrid views against perspective-only views, the same recipe and
+    # budget (abl_steps), one run per ablation seed; evaluated on its own (step 6)
+    ablation: dict[str, Path] = {}
+    if not no_ablation:
+        train_cubes, humus, train_sets = training_sets(out, q, panoramas, log)
+        persp = perspective_only_sets(out, train_cubes, humus, q, log)
+        a = q["abl_steps"]
+        for sd in [int(x) for x in q["abl_seeds"].split(",")]:
+            ablation[f"hybrid-{a}-s{sd}"] = finetune(out / f"abl-hybrid-s{sd}", train_sets, a, log, seed=sd)
+            ablation[f"persp-only-{a}-s{sd}"] = finetune(out / f"abl-persp-s{sd}", persp, a, log, seed=sd)
 
     # 3. every method calibrated by one rule on the validation locations
     methods = ",".join([*(f"{k}={v}" for k, v in models.items()), q["peers"], q["rect"]])
@@ -420,7 +461,7 @@ def main(out, panoramas, test_panoramas, checkpoints, seeds, no_ablation, write_
         steps.run("hybrid-eval", *val_sets, "--calibrate", "--methods", methods, *grid, "--out", cal.parent, log=log)
 
     chosen = json.loads(cal.read_text())["methods"]
-    candidates = [k for k in models if not k.startswith(("persp-only-", "hybrid-"))]  # not the ablation pair
+    candidates = list(models)
     ours = max(candidates, key=lambda k: chosen[k]["mms@3"] or 0.0)  # the candidate reported: best on validation
     if len(candidates) > 1:
         print(f"pipeline: {ours} is best on validation (MMS@3 {chosen[ours]['mms@3']:.3f}); it is the one reported")
@@ -457,6 +498,35 @@ def main(out, panoramas, test_panoramas, checkpoints, seeds, no_ablation, write_
         result["shipped"] = shipped_record(ship, source)
     elif write_docs:
         print("pipeline: the shipped file is not the model chosen here (run with --install); docs name no shipped file")
+    if ablation:  # 6. the ablation: calibrated on validation (its training scale), then test + wide pairs
+        a = q["abl_steps"]
+        abl_methods = ",".join(f"{k}={v}" for k, v in ablation.items())
+        cal_a = out / "cal-ablation" / "calibration.json"
+        if not steps.done(cal_a, "ablation calibration"):
+            steps.run(
+                "hybrid-eval",
+                *val_sets,
+                "--calibrate",
+                "--methods",
+                abl_methods,
+                "--scales",
+                2,
+                "--out",
+                cal_a.parent,
+                log=log,
+            )
+        abl = out / "test-ablation" / "summary.json"
+        if not steps.done(abl, "ablation test"):
+            steps.run(
+                "hybrid-eval",
+                *test_sets,
+                *wide_sets,
+                *("--calibration", cal_a, "--methods", abl_methods, "--scales", 2),
+                *("--compare", f"hybrid-{a},persp-only-{a}", "--out", abl.parent),
+                log=log,
+            )
+        summary_a = json.loads(abl.read_text())
+        result["ablation"] = {k: summary_a[k] for k in ("pairs", "images", "locations", "seeds", "comparison")}
     page = render(result, minutes=(time.perf_counter() - t0) / 60)
     (out / "results.md").write_text(page)
     if write_docs:

@@ -14,7 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from hybridpoint.eval.protocol_report import render_summary
+from hybridpoint.eval.protocol_report import comparison_table, render_summary
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS_JSON = REPO / "docs" / "results.json"
@@ -54,7 +54,27 @@ def render(summary: dict, minutes: float | None = None) -> str:
         )
     text = render_summary(summary, title="Results: fisheye/perspective matching on locations never used for any choice")
     first, _, rest = text.partition("\n\n")
-    return f"{first}\n\n" + " ".join(head) + f"\n\n{rest}"
+    page = f"{first}\n\n" + " ".join(head) + f"\n\n{rest}"
+    abl = summary.get("ablation")
+    if abl:
+        c = abl["comparison"]
+        seeds = abl.get("seeds", {})
+        lines = [
+            "# The paper's ablation: hybrid views against perspective-only views",
+            "",
+            f"The same recipe and budget, one run per seed, trained on the training locations' hybrid views "
+            f"({c['a']}) or on perspective-only views of the same locations ({c['b']}); each run calibrated "
+            f"on the validation locations at its training scale (x2), then tested on {abl['pairs']} pairs of "
+            f"{abl['images']} fisheye images of the {len(abl['locations'])} test locations: the test pairs and "
+            "the wide pairs (views sampled far off-axis, configs/wide-views.toml).",
+        ]
+        if seeds:
+            lines += ["", "| recipe | seeds | MMS@3 | correct@3 | AUC@0.5 |", "| --- | --- | --- | --- | --- |"]
+            for name, g in seeds.items():
+                cells = [f"{g[k]['mean']:.3f} +- {g[k]['std']:.3f}" for k in ("mms@3", "correct@3", "rot_auc@0.5")]
+                lines.append(f"| {name} | {len(g['members'])} | " + " | ".join(cells) + " |")
+        page += "\n" + "\n".join([*lines, "", *comparison_table(c)]) + "\n"
+    return page
 
 
 def main(argv=None) -> int:

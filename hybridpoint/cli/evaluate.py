@@ -122,6 +122,12 @@ def _floats(text: str | None, name: str):
     help="With --calibration: the label of the headline model among the checkpoints [ours].",
 )
 @click.option(
+    "--compare",
+    default=None,
+    help="With --calibration: 'A,B', two methods or seed groups (labels A-sN): their per-pair difference (seeds "
+    "averaged) with bootstrap intervals, over all pairs and per view-angle group (e.g. an ablation).",
+)
+@click.option(
     "--threads",
     type=int,
     default=0,
@@ -129,7 +135,19 @@ def _floats(text: str | None, name: str):
     help="Torch CPU threads for learned methods; 0 = auto (idle CPUs by load average, or OMP_NUM_THREADS).",
 )
 def evaluate_cmd(
-    set_dirs, out_dir, config_file, threads, calibrate, calibration, scales, rect_scales, extra, seed, ours_label, **_
+    set_dirs,
+    out_dir,
+    config_file,
+    threads,
+    calibrate,
+    calibration,
+    scales,
+    rect_scales,
+    extra,
+    seed,
+    ours_label,
+    compare,
+    **_,
 ):
     """Evaluate keypoints and descriptors of several methods on the fisheye/perspective
     pairs of a hybrid shard set (repeatability, matching score, precision, matches).
@@ -150,12 +168,27 @@ def evaluate_cmd(
       hybrid-eval runs/val-* --calibrate --methods ours,start,sift,disk,sift@rect --out runs/cal
       hybrid-eval runs/test-* --calibration runs/cal/calibration.json --methods ours,start,sift,disk,sift@rect \\
           --out runs/test
+      hybrid-eval runs/test-* --calibration runs/cal/calibration.json --out runs/test-abl \\
+          --methods hybrid-s0=a0.pt,hybrid-s1=a1.pt,persp-s0=b0.pt,persp-s1=b1.pt --compare hybrid,persp
     """
     from ..eval.methods import OPENCV_METHODS, configure_torch_threads
     from ..io import InputError
 
     if calibrate or calibration:
-        _protocol(set_dirs, out_dir, calibrate, calibration, scales, rect_scales, extra, seed, ours_label, threads, **_)
+        _protocol(
+            set_dirs,
+            out_dir,
+            calibrate,
+            calibration,
+            scales,
+            rect_scales,
+            extra,
+            seed,
+            ours_label,
+            compare,
+            threads,
+            **_,
+        )
         return
     if len(set_dirs) != 1:
         raise InputError("SET: give one set (several sets are pooled only by --calibrate / --calibration)")
@@ -173,7 +206,9 @@ def evaluate_cmd(
     click.echo(f"wrote {path} and {path.parent / 'report.md'}")
 
 
-def _protocol(set_dirs, out_dir, calibrate, calibration, scales, rect_scales, extra, seed, ours_label, threads, **opts):
+def _protocol(
+    set_dirs, out_dir, calibrate, calibration, scales, rect_scales, extra, seed, ours_label, compare, threads, **opts
+):
     """``--calibrate`` / ``--calibration``: eval/protocol.py, configured by its ProtocolConfig and the flags."""
     import dataclasses
 
@@ -201,6 +236,8 @@ def _protocol(set_dirs, out_dir, calibrate, calibration, scales, rect_scales, ex
         changes["seed"] = int(seed)
     if ours_label is not None:
         changes["ours"] = ours_label
+    if compare is not None:
+        changes["compare"] = compare
     cfg = dataclasses.replace(cfg, **changes)
     if opts.get("device") is not None:
         cfg.method.device = opts["device"]

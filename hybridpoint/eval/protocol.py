@@ -68,6 +68,9 @@ class ProtocolConfig:
     bootstrap: int = 2000  # bootstrap resamples of the intervals
     seed: int = 0  # RANSAC and bootstrap draws
     ours: str = "ours"  # the label of the headline model
+    # test step: "A,B", two methods or seed groups (labels A-sN) whose per-pair difference (seeds
+    # averaged per pair) is bootstrapped, over all pairs and per view-angle group (the ablation)
+    compare: str = ""
     axis_edges: tuple[float, ...] = (30.0, 60.0)
     chunk: int = 16
     limit: int = 0  # per set: only the first N samples (0 = all)
@@ -571,6 +574,64 @@ def summarise(rows: list[dict], kinds: dict, cfg: ProtocolConfig, eps) -> dict:
         head["ratio"] = head["intervals"]["mms@3"]["location"]["ratio"]
         out["headline"] = head
     out["seeds"] = seed_groups(out["all"])
+    if cfg.compare:
+        out["comparison"] = compare_arms(cal, cfg)
+    return out
+
+
+def arm_members(cal: dict, name: str) -> list[str]:
+    """The methods of arm ``name``: the method itself, or its seeds ``name-sN``."""
+    return [m for m in cal if m == name or re.fullmatch(rf"{re.escape(name)}-s\d+", m)]
+
+
+def compare_arms(cal: dict, cfg: ProtocolConfig) -> dict:
+    """``cfg.compare`` "A,B": per pair, each arm's value averaged over its seeds; the difference
+    A - B with 95% bootstrap intervals over locations and fisheye images, over every pair and
+    per view-angle group (the pairs of a group are resampled by the same units)."""
+    names = [n.strip() for n in cfg.compare.split(",") if n.strip()]
+    if len(names) != 2:
+        raise InputError(f"--compare: expected two methods or seed groups 'A,B', got {cfg.compare!r}")
+    arms = {}
+    for n in names:
+        ms = arm_members(cal, n)
+        if not ms:
+            raise InputError(f"--compare: {n}: no method or seed group (labels {n}-sN) among {', '.join(cal)}")
+        arms[n] = ms
+    values = _values()
+
+    def averaged(ms: list[str]) -> list[dict]:
+        by_id: dict[str, list[dict]] = {}
+        for m in ms:
+            for r in cal[m]:
+                by_id.setdefault(r["id"], []).append(r)
+        rows = []
+        for rs in by_id.values():
+            if len(rs) == len(ms):  # pairs every seed has
+                row = {k: rs[0][k] for k in ("id", "location", "image", "group")}
+                row.update({k: float(np.mean([fn(r) for r in rs])) for k, fn in values.items()})
+                rows.append(row)
+        return rows
+
+    a, b = averaged(arms[names[0]]), averaged(arms[names[1]])
+    groups = sorted({r["group"] for r in a if r["group"] is not None}, key=_group_order)
+    out = {"a": names[0], "b": names[1], "members": arms, "all": {}, "by_group": {}}
+    for scope, keep in [("all", None), *((g, g) for g in groups)]:
+        ra = [r for r in a if keep is None or r["group"] == keep]
+        rb = [r for r in b if keep is None or r["group"] == keep]
+        entry = {
+            k: {
+                "a": float(np.mean([r[k] for r in ra])) if ra else None,
+                "b": float(np.mean([r[k] for r in rb])) if rb else None,
+                **{
+                    u: bootstrap(ra, rb, u, lambda r, k=k: r[k], cfg.bootstrap, cfg.seed) for u in ("location", "image")
+                },
+            }
+            for k in values
+        }
+        if scope == "all":
+            out["all"] = entry
+        else:
+            out["by_group"][scope] = entry
     return out
 
 

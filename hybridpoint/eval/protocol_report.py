@@ -141,6 +141,35 @@ def headline(summary: dict) -> list[str]:
     return [*lines, "", verdict]
 
 
+def comparison_table(c: dict) -> list[str]:
+    """The ``--compare A,B`` section: each arm's mean (seeds averaged per pair) and A - B with its intervals."""
+    a, b = c["a"], c["b"]
+    lines = [
+        f"## {a} against {b} (calibrated points; seeds averaged per pair)",
+        "",
+        f"{a}: {', '.join(c['members'][a])}; {b}: {', '.join(c['members'][b])}.",
+        "",
+        f"| pairs | n | metric | {a} | {b} | {a} - {b} [95%, locations] | [95%, fisheye images] |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for scope, entry in [("all", c["all"]), *c["by_group"].items()]:
+        for k, e in entry.items():
+            loc, img = e["location"], e["image"]
+            lines.append(
+                f"| {scope} | {loc['pairs']} | {k} | {_f(e['a'])} | {_f(e['b'])} | {_ci(loc, nd=3)} | "
+                f"[{_f(img['diff_ci95'][0])}, {_f(img['diff_ci95'][1])}] |"
+            )
+    lo, hi = c["all"]["mms@3"]["location"]["diff_ci95"]
+    verdict = (
+        f"Over all pairs the MMS@3 interval lies above 0: {a} is ahead."
+        if lo > 0
+        else f"Over all pairs the MMS@3 interval lies below 0: {b} is ahead."
+        if hi < 0
+        else "Over all pairs the MMS@3 interval includes 0: the difference is inside the noise, not a result."
+    )
+    return [*lines, "", verdict]
+
+
 def render_summary(summary: dict, title: str = "Evaluation: the calibrated protocol") -> str:
     cal = summary.get("calibration", {})
     L = [f"# {title}", ""]
@@ -174,6 +203,8 @@ def render_summary(summary: dict, title: str = "Evaluation: the calibrated proto
         for name, g in summary["seeds"].items():
             cells = [f"{_f(g[k]['mean'])} +- {_f(g[k]['std'])}" for k in ("mms@3", "correct@3", "rot_auc@0.5")]
             L.append(f"| {name} | {len(g['members'])} | " + " | ".join(cells) + " |")
+    if summary.get("comparison"):
+        L += ["", *comparison_table(summary["comparison"])]
     if summary.get("checkpoints"):
         L += ["", "## Checkpoints", ""]
         L += [f"- `{p}`: sha256 `{h}`" for p, h in summary["checkpoints"].items()]

@@ -175,16 +175,23 @@ def test_pipelines_refuse_bad_input(tmp_path):
 )
 def test_shipped_recipe_quick(tmp_path):
     """pipelines.shipped at smoke size: data for every split, fine-tuning, the ablation pair, the
-    calibration on validation locations, the test evaluation and the results page; the page is
-    the summary's, and a rerun skips every step."""
+    calibration on validation locations, the test evaluation, the ablation's own calibration and
+    test (test and wide pairs, the arms compared) and the results page; the page is the
+    summary's, and a rerun skips every step."""
     from pipelines.shipped_report import render, trim
 
     out = tmp_path / "shipped"
     _run(["pipelines.shipped", "--out", str(out), "--quick"], REPO)
     for s in ("h-train-equi185", "h-train-kb", "h-val-equi190", "h-test-equi190", "h-test-ds", "h-persp-o3d"):
         assert verify_set(out / s) == [], s
+    assert verify_set(out / "h-wide-equi190") == [] and verify_set(out / "h-wide-ds") == []
     cal = json.loads((out / "cal" / "calibration.json").read_text())
-    assert set(cal["methods"]) == {"ours", "start", "sift", "sift@rect", "hybrid-1", "persp-only-1"}
+    assert set(cal["methods"]) == {"ours", "start", "sift", "sift@rect"}
+    cal_a = json.loads((out / "cal-ablation" / "calibration.json").read_text())
+    assert set(cal_a["methods"]) == {"hybrid-1-s0", "persp-only-1-s0"}
+    abl = json.loads((out / "test-ablation" / "summary.json").read_text())
+    assert abl["comparison"]["members"] == {"hybrid-1": ["hybrid-1-s0"], "persp-only-1": ["persp-only-1-s0"]}
+    assert set(abl["sets"]) == {"h-test-equi190", "h-test-ds", "h-wide-equi190", "h-wide-ds"}
     assert cal["locations"] == ["brightday"]  # validation: not a training location, not the test one
     summary = json.loads((out / "test" / "summary.json").read_text())
     assert summary["locations"] == ["crossroads"]
@@ -193,7 +200,10 @@ def test_shipped_recipe_quick(tmp_path):
         assert summary["all"][m]["cal"]["variant"] == c["variant"]
     assert summary["headline"]["ours"] == "ours" and summary["headline"]["best_peer"] in ("start", "sift", "sift@rect")
     assert any(m.startswith("ours@2 t") for m in summary["all"])  # the checkpoint's own rule, for the record
-    assert (out / "results.md").read_text().endswith(render(trim(summary)).split("\n\n", 2)[2])
+    result = trim(summary)
+    result["ablation"] = {k: abl[k] for k in ("pairs", "images", "locations", "seeds", "comparison")}
+    page = (out / "results.md").read_text()
+    assert page.endswith(render(result).split("\n\n", 2)[2]) and "The paper's ablation" in page
     ft = str(out / "ft-main" / "checkpoint.pt")
     rule = next(d for m, d in summary["method_details"].items() if ":rule" in m)
     assert rule["checkpoint"] == ft and summary["checkpoints"][ft] == rule["sha256"]

@@ -213,6 +213,53 @@ def test_seed_groups_report_mean_and_sample_std():
     assert g["ours"]["mms@3"]["std"] == pytest.approx(np.std([1, 2, 4], ddof=1))
 
 
+def test_compare_arms_averages_seeds_per_pair_and_shifts_exactly():
+    """--compare A,B: arm A's seeds are averaged per pair (checked against the mean of the seeds'
+    values computed here); when every pair of A is B's plus 0.05 the difference is 0.05 with a
+    zero-width interval, overall and in each view-angle group; names without members are refused."""
+    from hybridpoint.eval.protocol_report import comparison_table
+
+    rng = np.random.default_rng(0)
+
+    def rows(values):
+        return [
+            {
+                "id": f"p{i}",
+                "location": f"loc{i % 4}",
+                "image": f"im{i // 3}",
+                "group": ["<30", "30-60", ">60"][i % 3],
+                "mms@3": float(v),
+                "correct@3": 100 * float(v),
+                "rot_err": 0.1,
+            }
+            for i, v in enumerate(values)
+        ]
+
+    base = rng.uniform(0.2, 0.6, 36)
+    noise = rng.normal(0, 0.02, 36)
+    cal = {
+        "hyb-s0": rows(base + 0.05 + noise),
+        "hyb-s1": rows(base + 0.05 - noise),  # the seeds' mean is base + 0.05 exactly
+        "persp": rows(base),
+        "hyb-other": rows(base * 0),  # not a seed of "hyb": left out
+    }
+    cfg = ProtocolConfig(compare="hyb,persp", bootstrap=300)
+    c = protocol.compare_arms(cal, cfg)
+    assert c["members"] == {"hyb": ["hyb-s0", "hyb-s1"], "persp": ["persp"]}
+    assert c["all"]["mms@3"]["a"] == pytest.approx(float(np.mean(base + 0.05)))
+    for entry in [c["all"], *c["by_group"].values()]:
+        for unit in ("location", "image"):
+            iv = entry["mms@3"][unit]
+            assert iv["diff"] == pytest.approx(0.05) and iv["diff_ci95"] == pytest.approx([0.05, 0.05])
+            assert entry["correct@3"][unit]["diff"] == pytest.approx(5.0)
+    assert list(c["by_group"]) == ["<30", "30-60", ">60"] and c["by_group"][">60"]["mms@3"]["location"]["pairs"] == 12
+    assert "hyb is ahead" in "\n".join(comparison_table(c))
+    with pytest.raises(InputError, match="nope"):
+        protocol.compare_arms(cal, ProtocolConfig(compare="hyb,nope"))
+    with pytest.raises(InputError, match="two"):
+        protocol.compare_arms(cal, ProtocolConfig(compare="hyb"))
+
+
 def test_bad_calibration_file_and_unknown_method(sets, tmp_path):
     val, test = sets
     bad = tmp_path / "c.json"
