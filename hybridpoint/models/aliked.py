@@ -198,6 +198,13 @@ class SDDH(nn.Module):
         return out
 
 
+_STRIP_PIXELS = 1 << 15  # pixels per strip of AlikedNet.features' full-resolution projection
+
+
+def _layout(x: torch.Tensor) -> torch.memory_format:
+    return torch.channels_last if x.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
+
+
 class FeatureField:
     """ALIKED's full-resolution feature map F, evaluated only where it is read.
 
@@ -213,15 +220,26 @@ class FeatureField:
     forward and backward.
     """
 
-    def __init__(self, parts: list[torch.Tensor], size: tuple[int, int], offset: tuple[int, int] = (0, 0)):
-        self.parts = parts  # (B, c, Hp, Wp), (B, c, Hp/2, Wp/2), (B, c, Hp/8, .), (B, c, Hp/32, .)
+    def __init__(
+        self,
+        parts: list[torch.Tensor],
+        size: tuple[int, int],
+        offset: tuple[int, int] = (0, 0),
+        lift: nn.Conv2d | None = None,
+    ):
+        # (B, c, Hp, Wp), (B, c, Hp/2, Wp/2), (B, c, Hp/8, .), (B, c, Hp/32, .); with ``lift``, the
+        # first is the encoder's full-resolution output and its projection is selu(lift(.)), made
+        # at the pixels read (it is 1x1), so the full-resolution projection is never stored
+        self.parts = parts
         self.size = size  # (H, W) of the map (the image before padding to a multiple of 32)
         self.offset = offset  # (x, y) of pixel (0, 0) in the padded frame
+        self.lift = lift
         self.padded = tuple(parts[0].shape[-2:])
 
     @property
     def shape(self) -> tuple[int, int, int, int]:
-        return (self.parts[0].shape[0], sum(p.shape[1] for p in self.parts), *self.size)
+        first = self.lift.out_channels if self.lift is not None else self.parts[0].shape[1]
+        return (self.parts[0].shape[0], first + sum(p.shape[1] for p in self.parts[1:]), *self.size)
 
     @property
     def device(self) -> torch.device:
@@ -235,7 +253,7 @@ class FeatureField:
         """The field of a batch slice (``field[k : k + 1]``), as a tensor map's."""
         if not isinstance(index, slice):
             raise TypeError("FeatureField: index with a slice (field[k : k + 1])")
-        return FeatureField([p[index] for p in self.parts], self.size, self.offset)
+        return FeatureField([p[index] for p in self.parts], self.size, self.offset, self.lift)
 
     def at(self, i: int, xy: torch.Tensor) -> torch.Tensor:
         """F of image ``i`` at integer pixels ``xy`` (P, 2) (x, y) of the map -> (dim, P)."""
@@ -250,6 +268,8 @@ class FeatureField:
             cols = [first.reshape(first.shape[0], -1).index_select(1, idx)]
         else:  # channels-last (inference on CPU): (H, W, C) in memory
             cols = [first.permute(1, 2, 0).reshape(-1, first.shape[0]).index_select(0, idx).T]
+        if self.lift is not None:
+            cols[0] = F.selu(self.lift.weight[:, :, 0, 0] @ cols[0])
         g = torch.stack([qx * (2.0 / (wp - 1)) - 1.0, qy * (2.0 / (hp - 1)) - 1.0], dim=-1).to(self.dtype)
         g = g.view(1, -1, 1, 2)
         for part in self.parts[1:]:
@@ -272,7 +292,8 @@ class FeatureField:
         """The whole map (B, dim, H, W), as ``AlikedNet.dense`` builds it (for checks)."""
         hp, wp = self.padded
         up = dict(size=(hp, wp), mode="bilinear", align_corners=True)
-        x = torch.cat([self.parts[0], *(F.interpolate(p, **up) for p in self.parts[1:])], dim=1)
+        first = self.parts[0] if self.lift is None else F.selu(self.lift(self.parts[0]))
+        x = torch.cat([first, *(F.interpolate(p, **up) for p in self.parts[1:])], dim=1)
         ox, oy = self.offset
         return F.normalize(x, p=2, dim=1)[..., oy : oy + self.size[0], ox : ox + self.size[1]]
 
@@ -353,22 +374,27 @@ class AlikedNet(nn.Module):
         x2 = self.block2(self.pool2(x1))
         x3 = self.block3(self.pool4(x2))
         x4 = self.block4(self.pool4(x3))
-        parts = [
-            self.gate(self.conv1(x1)),
-            self.gate(self.conv2(x2)),
-            self.gate(self.conv3(x3)),
-            self.gate(self.conv4(x4)),
-        ]
+        coarse = [self.gate(self.conv2(x2)), self.gate(self.conv3(x3)), self.gate(self.conv4(x4))]
         first = self.score_head[0].weight  # (8, dim, 1, 1); the concatenation's channel blocks in order
-        c = parts[0].shape[1]
+        c = self.conv1.out_channels
+        blocks = [first[:, j * c : (j + 1) * c].contiguous(memory_format=_layout(x1)) for j in range(4)]
+        # the full-resolution projection, strip by strip into the score's first layer: its dim / 4
+        # channels stay in cache instead of going through memory (FeatureField makes it where read)
+        rows = max(1, _STRIP_PIXELS // x1.shape[-1])
+        s = torch.cat(
+            [
+                F.conv2d(self.gate(self.conv1(x1[..., r : r + rows, :])), blocks[0])
+                for r in range(0, x1.shape[-2], rows)
+            ],
+            dim=2,
+        )
         up = dict(size=image.shape[-2:], mode="bilinear", align_corners=True)
-        s = F.conv2d(parts[0], first[:, :c])
-        for j, part in enumerate(parts[1:], start=1):
-            s = s + F.interpolate(F.conv2d(part, first[:, j * c : (j + 1) * c]), **up)
+        for part, wj in zip(coarse, blocks[1:]):
+            s = s + F.interpolate(F.conv2d(part, wj), **up)
         score = torch.sigmoid(self.score_head[1:](s))
         if ph or pw:
             score = score[..., pad[2] : pad[2] + h, pad[0] : pad[0] + w]
-        return FeatureField(parts, (h, w), (pad[0], pad[2])), score
+        return FeatureField([x1, *coarse], (h, w), (pad[0], pad[2]), lift=self.conv1), score
 
     def descriptors(self, fmap, keypoints: list[torch.Tensor]) -> list[torch.Tensor]:
         """SDDH descriptors at ``keypoints`` from a feature map (B, dim, H, W) or a ``FeatureField``."""
