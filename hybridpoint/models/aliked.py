@@ -269,7 +269,8 @@ class FeatureField:
         else:  # channels-last (inference on CPU): (H, W, C) in memory
             cols = [first.permute(1, 2, 0).reshape(-1, first.shape[0]).index_select(0, idx).T]
         if self.lift is not None:
-            cols[0] = F.selu(self.lift.weight[:, :, 0, 0] @ cols[0])
+            z = self.lift.weight[:, :, 0, 0] @ cols[0]
+            cols[0] = F.selu(z if self.lift.bias is None else z + self.lift.bias[:, None])
         g = torch.stack([qx * (2.0 / (wp - 1)) - 1.0, qy * (2.0 / (hp - 1)) - 1.0], dim=-1).to(self.dtype)
         g = g.view(1, -1, 1, 2)
         for part in self.parts[1:]:
