@@ -1,6 +1,6 @@
 """Training step throughput per model preset: samples/s, s/step, data-wait fraction, MFU.
 
-Runs the real training path (``hybridpoint.train.train``: shard reader, DataLoader
+Runs the real training path (``hybridpoint.training.cells.train``: shard reader, DataLoader
 workers, photometric augmentation, loss, backward, Adam) on a small synthetic set at
 320x320 (paper size) for a few steps per preset, and reads ``metrics.jsonl``:
 ``--stage detector`` (default) on ``shapes`` images, ``--stage joint`` on a hybrid set
@@ -37,7 +37,7 @@ from _ratio import report  # bench/_ratio.py: the line make bench collects
 from hybridpoint.config import merge
 from hybridpoint.models.info import model_summary
 from hybridpoint.shards import generate_set
-from hybridpoint.train import TrainConfig, train
+from hybridpoint.training.cells import TrainConfig, train
 
 PRESETS = ("tiny", "small", "paper", "superpoint")
 

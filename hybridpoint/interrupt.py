@@ -14,7 +14,7 @@ SIGINT to the terminal's process group. Every command runs under ``handling()``
   worker pool or while a thread writes an image: between samples and while waiting on
   the pool (``hybridpoint.shards.generate``), between locations (``cubemap2fisheye``),
   images (``kitti360``), label batches (``label``); a training step is finished and
-  checkpointed (``hybridpoint.train``, ``hybridpoint.finetune``; under torchrun the
+  checkpointed (``hybridpoint.training.loop``, for every objective; under torchrun the
   ranks agree on the step). A signal still pending when the block ends raises there.
 - A second signal while stopping, and any signal while the stopped command exits, is
   ignored (SIGKILL still ends the process at once).

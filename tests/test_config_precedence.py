@@ -136,7 +136,7 @@ def test_hybrid_train_label(hybrid, tmp_path):
 
 
 def test_hybrid_train_finetune(hybrid, tmp_path, monkeypatch):
-    import hybridpoint.finetune as ft
+    import hybridpoint.training.finetune as ft
     from hybridpoint.cli.train import main
 
     seen = {}

@@ -117,9 +117,11 @@ def test_library_modules_never_import_a_cli_module(root):
         if is_cli(m):
             continue
         assert not [d for d in deps if is_cli(d)], f"{m} imports {sorted(d for d in deps if is_cli(d))}"
-    # the other direction: hybridpoint.train does not import hybridpoint.cli.train at any depth
+    # the other direction: the training package (and the older `-m hybridpoint.train` entry, which
+    # runs the CLI module by name) does not import hybridpoint.cli at any depth
     if root == "hybridpoint":
-        assert not any(i.startswith("hybridpoint.cli") for i in imports(REPO / "hybridpoint" / "train.py"))
+        for path in [REPO / "hybridpoint" / "train.py", *(REPO / "hybridpoint" / "training").glob("*.py")]:
+            assert not any(i.startswith("hybridpoint.cli") for i in imports(path)), path
 
 
 @pytest.mark.parametrize(
@@ -154,8 +156,9 @@ def test_the_cli_kit_is_on_the_ground_floor():
         assert not [d for d in deps if d.startswith("hybridpoint.cli")], m
 
 
-TRAINING = ("hybridpoint.train", "hybridpoint.finetune", "hybridpoint.adaptation", "hybridpoint.labels")
-TRAINING += ("hybridpoint.losses", "hybridpoint.augment")
+TRAINING = ("hybridpoint.training", "hybridpoint.training.loop", "hybridpoint.training.cells")
+TRAINING += ("hybridpoint.training.finetune", "hybridpoint.training.schedule", "hybridpoint.training.augment")
+TRAINING += ("hybridpoint.training.checkpoint", "hybridpoint.adaptation", "hybridpoint.labels", "hybridpoint.losses")
 
 
 def _reach(g: dict, m: str) -> set:
@@ -175,6 +178,8 @@ def test_training_and_evaluation_do_not_import_each_other():
     geometry and shards."""
     g = graph("hybridpoint")
     assert set(TRAINING) <= set(g)
+    # every module of the training package is in TRAINING
+    assert {m for m in g if m.startswith("hybridpoint.training")} <= set(TRAINING)
     for m in TRAINING:
         bad = sorted(d for d in _reach(g, m) if d.startswith("hybridpoint.eval"))
         assert not bad, f"{m} imports {bad}"

@@ -18,7 +18,7 @@ from hybridpoint.shards import generate_set, read_index
 SCRIPT = textwrap.dedent("""
     import os, sys, torch
     from hybridpoint.config import merge
-    from hybridpoint.train import TrainConfig, run_training
+    from hybridpoint.training.cells import TrainConfig, run_training
     shards, out = sys.argv[1], sys.argv[2]
     cfg = merge(TrainConfig(), {"stage": "joint", "model": "tiny", "steps": 3, "log_every": 1, "checkpoint_every": 3,
                                 "seed": 4, "log_sample_ids": True,

@@ -11,13 +11,14 @@ import pytest
 import torch
 
 from hybridpoint.eval.threshold import calibrate_threshold
-from hybridpoint.finetune import FinetuneConfig, InferenceConfig, finetune, step_loss
 from hybridpoint.geometry.cameras import camera_from_json
 from hybridpoint.geometry.mapping import perspective_to_fisheye
 from hybridpoint.io import InputError
 from hybridpoint.models import HybridPoint
 from hybridpoint.models.aliked import AlikedNet
+from hybridpoint.models.hybrid_aliked import InferenceConfig
 from hybridpoint.shards import ShardSet, generate_set
+from hybridpoint.training.finetune import FinetuneConfig, finetune, step_loss
 
 spec = importlib.util.spec_from_file_location(
     "_eval_sets", __import__("pathlib").Path(__file__).parent / "eval" / "test_evaluate.py"

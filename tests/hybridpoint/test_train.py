@@ -17,7 +17,8 @@ from hybridpoint.io import InputError
 from hybridpoint.labels import pad_keypoints, write_labels
 from hybridpoint.models.inference import read_checkpoint
 from hybridpoint.shards import generate_set, read_index
-from hybridpoint.train import EpochBatchSampler, NonFiniteLoss, TrainConfig, run_training, train
+from hybridpoint.training.cells import EpochBatchSampler, TrainConfig, run_training, train
+from hybridpoint.training.loop import NonFiniteLoss
 
 CAMERA = Equidistant(width=64, height=64, fx=64 / np.pi, fy=64 / np.pi, cx=31.5, cy=31.5, fov_deg=180.0)
 VIEWS = HomographyConfig(
@@ -221,7 +222,7 @@ def test_sampler_resumes_at_the_exact_batch_and_permutes_each_epoch():
 
 
 def test_a_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(shapes_set, tmp_path, monkeypatch):
-    import hybridpoint.train as T
+    import hybridpoint.training.cells as T
 
     real = T.compute_losses
     calls = {"n": 0}
@@ -312,7 +313,7 @@ def test_every_shipped_config_loads(repo_dir):
     paths = sorted((repo_dir / "configs").glob("*.toml"))
     assert len(paths) >= 5
     from datagen.perspectives import PerspectivesConfig
-    from hybridpoint.finetune import FinetuneConfig
+    from hybridpoint.training.finetune import FinetuneConfig
 
     for p in paths:
         base = (
@@ -368,7 +369,7 @@ def test_the_paper_chain_train_label_train(shapes_set, hybrid_set, tmp_path):
 
 
 def test_augmentation_is_photometric_seeded_and_bounded():
-    from hybridpoint.augment import AugmentConfig, augment
+    from hybridpoint.training.augment import AugmentConfig, augment
 
     img = np.zeros((32, 32), np.float32)
     img[10, 20] = 1.0

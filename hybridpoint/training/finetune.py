@@ -1,7 +1,9 @@
 """Hybrid fine-tuning of a pretrained extractor (``aliked`` family) on hybrid shards.
 
-This is the recipe of the shipped model (models/README.md), beside the paper's
-from-scratch recipe (``hybridpoint.train``). It is a deviation from the paper: the
+This is the objective of the shipped model (models/README.md), beside the paper's
+from-scratch cell objective (``training.cells``); both run in the one loop
+(``training.loop``: DDP under torchrun, the non-finite guard, exact resume, metrics,
+SIGTERM). It is a deviation from the paper: the
 network is ALIKED (pretrained on perspective images, not trained from synthetic
 shapes), and the losses are written for a dense score map and sparse descriptors
 instead of the 65-way cell classifier. What it keeps from the paper is the point of
@@ -33,26 +35,30 @@ One step, for one hybrid sample (fisheye F, views V_1..V_K with K_k, H_k):
 Batch norm stays in eval mode (running statistics of the pretrained network): one
 fisheye image per step is too small a batch to re-estimate them.
 
-SIGTERM / SIGINT (``hybridpoint.interrupt``) finish the step in progress, write a
-checkpoint at it and stop; ``--resume`` continues bit for bit (every draw of step s comes
-from (seed, s)).
+The schedule is a linear warm-up then a cosine decay to 0 (``training.schedule``), the
+gradient norm is clipped at ``grad_clip``, and the photometric jitter's ranges are
+``jitter`` (``training.augment.jitter``). Every draw of step s comes from (seed, s): the
+sample is permutation(seed, epoch)[s mod n], its view choice and jitter come from
+(seed, s), so ``--resume`` continues bit for bit. Under torchrun rank r of R trains on
+sample number s * R + r at step s (R samples a step), its draws from that number.
 """
 
 from __future__ import annotations
 
-import json
-import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
+import torch.nn as nn
 
-from . import interrupt
-from .geometry.warp import down_coords, up_coords, upsample
-from .io import InputError, remove_temps, truncate_metrics, write_json_atomic
-from .models.checkpoint import CHECKPOINT_FORMAT, save_checkpoint
-from .models.hybrid_aliked import InferenceConfig
+from ..geometry.warp import down_coords, up_coords, upsample
+from ..io import InputError
+from ..models.hybrid_aliked import InferenceConfig
+from . import loop
+from .augment import JitterConfig, jitter
+from .loop import DistInfo, TrainRun
+from .schedule import Schedule, StepSchedule
 
 
 @dataclass
@@ -78,7 +84,9 @@ class FinetuneConfig:
     desc_weight: float = 1.0
     det_weight: float = 20.0
     keep_weight: float = 20.0
-    photometric: bool = True  # brightness/contrast jitter, independently for F and each view
+    photometric: bool = True  # brightness/contrast/gamma jitter, independently for F and each view
+    jitter: JitterConfig = field(default_factory=JitterConfig)  # its ranges
+    grad_clip: float = 1.0  # max gradient norm of the trainable parameters, 0 = off
     # not forgetting (0 / False: the shipped recipe): the view descriptors that the fisheye ones
     # are pulled to come from the frozen initial network; the student's view descriptors are
     # kept near the initial network's (1 - cosine); the fisheye score map and descriptors too
@@ -92,18 +100,12 @@ class FinetuneConfig:
     inference: InferenceConfig = field(default_factory=InferenceConfig)
 
 
-def _load_init(net, cfg: FinetuneConfig):
-    import torch
-
-    from .models.hybrid_aliked import published_weights
+def _load_init(net, cfg: FinetuneConfig) -> str:
+    from ..models.hybrid_aliked import published_weights
+    from .checkpoint import read_weights
 
     path = Path(cfg.init) if cfg.init else published_weights(cfg.variant)
-    if not path.is_file():
-        raise InputError(f"{path}: initial weights not found")
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    if isinstance(state, dict) and state.get("format") == CHECKPOINT_FORMAT:
-        state = state["model"]
-    missing, unexpected = net.load_state_dict(state, strict=False)
+    missing, unexpected = net.load_state_dict(read_weights(path), strict=False)
     if missing or unexpected:
         raise InputError(
             f"{path}: weights do not fit {cfg.variant} (missing {missing[:3]}, unexpected {unexpected[:3]})"
@@ -111,26 +113,18 @@ def _load_init(net, cfg: FinetuneConfig):
     return str(path)
 
 
-def _sample_rng(seed: int, step: int) -> np.random.Generator:
-    return np.random.default_rng([seed, step, 7])
-
-
-def _photometric(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    a = rng.uniform(0.7, 1.3)
-    b = rng.uniform(-0.12, 0.12)
-    g = rng.uniform(0.8, 1.25)
-    x = np.clip(img.astype(np.float32) / 255.0, 0, 1) ** g
-    return np.clip(a * (x - 0.5) + 0.5 + b, 0.0, 1.0).astype(np.float32)
+def _sample_rng(seed: int, number: int) -> np.random.Generator:
+    """The generator of sample number ``number`` of the run (the step, in one process)."""
+    return np.random.default_rng([seed, number, 7])
 
 
 def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.random.Generator) -> tuple:
     """The loss of one hybrid sample; returns (loss tensor, dict of floats)."""
-    import torch
     import torch.nn.functional as F
 
-    from .geometry.cameras import camera_from_json
-    from .geometry.mapping import fisheye_to_perspective, perspective_to_fisheye
-    from .models.aliked import detect
+    from ..geometry.cameras import camera_from_json
+    from ..geometry.mapping import fisheye_to_perspective, perspective_to_fisheye
+    from ..models.aliked import detect
 
     s = cfg.inference.fisheye_scale
     camera = camera_from_json(sample["fisheye/camera"])
@@ -147,8 +141,8 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
         views, Kk, Hk = views[pick], Kk[pick], Hk[pick]
     nv, vh, vw = views.shape
     if cfg.photometric:
-        f_img = _photometric(fish, rng)
-        v_img = np.stack([_photometric(v, rng) for v in views])
+        f_img = jitter(fish, rng, cfg.jitter)
+        v_img = np.stack([jitter(v, rng, cfg.jitter) for v in views])
     else:
         f_img, v_img = fish.astype(np.float32) / 255.0, views.astype(np.float32) / 255.0
     f_up = upsample(f_img, s)
@@ -235,108 +229,107 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
     return loss, {"loss": loss.item(), **parts, "positives": npos}
 
 
+class _StudentStep(nn.Module):
+    """One sample's loss as a module call (what DDP wraps): the student is its module, the
+    frozen teacher is held outside the module tree (no gradients, nothing to synchronise)."""
+
+    def __init__(self, student: nn.Module, teacher: nn.Module, cfg: FinetuneConfig):
+        super().__init__()
+        self.student, self.cfg = student, cfg
+        self._teacher = [teacher]
+
+    def forward(self, sample: dict, rng: np.random.Generator):
+        return step_loss(self.student, self._teacher[0], sample, self.cfg, rng)
+
+
+class FinetuneObjective(loop.Objective):
+    """The hybrid fine-tuning objective: ``step_loss`` on one hybrid sample per step and rank."""
+
+    name = "finetune"
+    timing = ("elapsed_s",)
+
+    def __init__(self, cfg: FinetuneConfig):
+        super().__init__(cfg, "cpu")
+        self.grad_clip = cfg.grad_clip
+        self.find_unused_parameters = True  # a step without positives leaves the descriptor head out
+        self.sets, self.index, self.init, self.teacher = [], [], "", None
+
+    def build(self, dist: DistInfo, device: torch.device, run_dir: Path) -> TrainRun:
+        import copy
+
+        from ..models.aliked import AlikedNet
+        from ..shards import ShardSet
+
+        cfg = self.cfg
+        if not cfg.shards:
+            raise InputError("finetune: no --shards given")
+        self.sets = [ShardSet(p, kind="hybrid") for p in cfg.shards]
+        self.index = [(i, j) for i, ss in enumerate(self.sets) for j in range(len(ss))]
+        if not self.index:
+            raise InputError("finetune: the shard sets have no samples")
+        student = AlikedNet(cfg.variant)
+        self.init = _load_init(student, cfg)
+        self.teacher = copy.deepcopy(student).eval()
+        for p in self.teacher.parameters():
+            p.requires_grad_(False)
+        student.eval()  # batch norm keeps the pretrained running statistics
+        for name in cfg.frozen:
+            if not hasattr(student, name):
+                raise InputError(f"finetune: frozen: {cfg.variant} has no module {name!r}")
+            for p in getattr(student, name).parameters():
+                p.requires_grad_(False)
+        opt = torch.optim.Adam(
+            [p for p in student.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
+        )
+        sched = StepSchedule(opt, Schedule(cfg.lr, cfg.steps, cfg.warmup, "cosine"))
+        return TrainRun(cfg, dist, device, student, None, opt, sched, run_dir)
+
+    def check(self, path: Path, ckpt: dict, model: nn.Module) -> None:
+        if ckpt["model_config"] != model.config.to_dict():
+            raise InputError(
+                f"{path}: holds another network than variant {self.cfg.variant!r}; resume with the config that made it"
+            )
+
+    def forward(self, run: TrainRun) -> nn.Module:
+        return _StudentStep(run.model, self.teacher, self.cfg)
+
+    def batches(self, run: TrainRun):
+        n, ws, perm_epoch, perm = len(self.index), run.dist.world_size, None, None
+        step = run.step
+        while True:
+            number = step * ws + run.dist.rank
+            epoch, pos = divmod(number, n)
+            if epoch != perm_epoch:
+                perm_epoch, perm = epoch, np.random.default_rng([self.cfg.seed, epoch]).permutation(n)
+            si, sj = self.index[perm[pos]]
+            yield self.sets[si].sample(sj), _sample_rng(self.cfg.seed, number)
+            step += 1
+
+    def losses(self, run: TrainRun, batch) -> tuple[torch.Tensor, dict]:
+        return run.net(*batch)
+
+    def checkpoint(self, run: TrainRun, state: dict) -> dict:
+        """The shipped family's checkpoint dict (with the ``recipe``) and the loop's state."""
+        from ..config import to_dict
+        from ..models.hybrid_aliked import HybridAliked
+
+        return {**HybridAliked(run.model, self.cfg.inference).checkpoint_dict(recipe=to_dict(self.cfg)), **state}
+
+    def config_json(self) -> dict:
+        return {**super().config_json(), "init_resolved": self.init}
+
+    def postfix(self, row: dict) -> dict:
+        return {"desc": f"{row['desc']:.3f}", "det": f"{row['det']:.4f}"}
+
+
 def finetune(cfg: FinetuneConfig, out_dir: str | Path, resume: bool = False, progress: bool = True) -> Path:
     """Fine-tune; writes ``out_dir/checkpoint.pt`` (atomic, every ``checkpoint_every`` steps),
-    ``metrics.jsonl`` and ``config.json``. Returns the checkpoint path."""
-    import contextlib
-    import copy
+    ``metrics.jsonl`` and ``config.json``. Returns the checkpoint path.
 
-    import torch
-    from tqdm import tqdm
-
-    from .config import to_dict
-    from .models.aliked import AlikedNet
-    from .models.hybrid_aliked import HybridAliked
-    from .shards import ShardSet
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    Raises:
+        loop.NonFiniteLoss: the loss became NaN/inf; the last good checkpoint is kept.
+    """
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    if not cfg.shards:
-        raise InputError("finetune: no --shards given")
-    sets = [ShardSet(p, kind="hybrid") for p in cfg.shards]
-    index = [(i, j) for i, ss in enumerate(sets) for j in range(len(ss))]
-    if not index:
-        raise InputError("finetune: the shard sets have no samples")
-    student = AlikedNet(cfg.variant)
-    init = _load_init(student, cfg)
-    teacher = copy.deepcopy(student).eval()
-    for p in teacher.parameters():
-        p.requires_grad_(False)
-    student.eval()  # batch norm keeps the pretrained running statistics
-    for name in cfg.frozen:
-        if not hasattr(student, name):
-            raise InputError(f"finetune: frozen: {cfg.variant} has no module {name!r}")
-        for p in getattr(student, name).parameters():
-            p.requires_grad_(False)
-    opt = torch.optim.Adam(
-        [p for p in student.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
-    )
-
-    def lr_at(step):
-        if step < cfg.warmup:
-            return cfg.lr * (step + 1) / cfg.warmup
-        t = (step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1)
-        return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
-
-    ckpt_path = out_dir / "checkpoint.pt"
-    remove_temps(out_dir, ["checkpoint.pt", "metrics.jsonl", "config.json"])  # of a killed run
-    start = 0
-    if resume and ckpt_path.is_file():
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-        student.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        start = int(ck["step"])
-    write_json_atomic(out_dir / "config.json", {**to_dict(cfg), "init_resolved": init})
-    bar = tqdm(total=cfg.steps, initial=start, desc="finetune", unit="step", disable=not progress)
-    truncate_metrics(out_dir / "metrics.jsonl", start)  # rows logged after the checkpoint we resume from
-    log = (out_dir / "metrics.jsonl").open("a")
-    t0 = time.time()
-    acc: dict[str, float] = {}
-    nacc = 0  # steps summed in acc (since the last row, or since the resume)
-
-    def save(done: int) -> None:
-        model = HybridAliked(student, cfg.inference)
-        save_checkpoint(
-            {**model.checkpoint_dict(recipe=to_dict(cfg)), "optimizer": opt.state_dict(), "step": done}, ckpt_path
-        )
-
-    # a SIGTERM / SIGINT ends the step in progress; the step is logged and checkpointed, then the run stops
-    with interrupt.deferred(), contextlib.closing(log), contextlib.closing(bar):
-        for step in range(start, cfg.steps):
-            epoch, pos = divmod(step, len(index))
-            perm = np.random.default_rng([cfg.seed, epoch]).permutation(len(index))
-            si, sj = index[perm[pos]]
-            sample = sets[si].sample(sj)
-            rng = _sample_rng(cfg.seed, step)
-            for g in opt.param_groups:
-                g["lr"] = lr_at(step)
-            loss, parts = step_loss(student, teacher, sample, cfg, rng)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
-            opt.step()
-            for k, v in parts.items():
-                acc[k] = acc.get(k, 0.0) + v
-            nacc += 1
-            bar.update(1)
-            done = step + 1
-            stop = interrupt.requested()
-            if done % cfg.log_every == 0 or done == cfg.steps or stop:
-                rec = {
-                    "step": done,
-                    "lr": lr_at(step),
-                    "elapsed_s": round(time.time() - t0, 1),
-                    **{k: v / nacc for k, v in acc.items()},
-                }
-                log.write(json.dumps(rec) + "\n")
-                log.flush()
-                bar.set_postfix(desc=f"{rec['desc']:.3f}", det=f"{rec['det']:.4f}")
-                acc, nacc = {}, 0
-            if done % cfg.checkpoint_every == 0 or done == cfg.steps or stop:
-                save(done)
-            if stop:
-                interrupt.stop(stop, where=f"at step {done}")
-    return ckpt_path
+    loop.run(FinetuneObjective(cfg), out_dir, resume, progress=progress)
+    return Path(out_dir) / "checkpoint.pt"

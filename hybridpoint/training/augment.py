@@ -1,10 +1,19 @@
-"""Photometric augmentation for training: Gaussian blur, brightness, noise. Nothing geometric.
+"""Photometric augmentation for training. Nothing geometric.
+
+Two recipes, each with its ranges in its objective's config:
+
+- ``augment`` (``AugmentConfig``, the cell objective's ``data.augment``): Gaussian blur,
+  brightness and contrast, noise, each with a probability (the paper's recipe).
+- ``jitter`` (``JitterConfig``, the fine-tuning objective's ``jitter``): contrast about
+  mid-grey, brightness offset and gamma, drawn for every image (the shipped model's
+  recipe), on uint8 images.
 
 Geometry comes from the shards only (design.md: training never synthesises views on
 the fly), so augmentation must not move a pixel: keypoint labels and descriptor
-correspondences stay exact. Every draw comes from the ``rng`` the caller passes,
-which the training loader seeds per sample from ``(seed, epoch, index)``: the same
-sample gets the same augmentation whatever the worker count or rank.
+correspondences stay exact. Every draw comes from the ``rng`` the caller passes, which
+the cell objective's loader seeds per sample from ``(seed, set, epoch, index)`` and the
+fine-tuning objective per sample from ``(seed, sample number)``: the same sample gets the
+same augmentation whatever the worker count, rank or resume point.
 """
 
 from __future__ import annotations
@@ -56,3 +65,28 @@ def augment(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> 
     if u[2] < cfg.noise_prob and noise_sigma > 0:
         out = out + rng.standard_normal(out.shape, dtype=np.float32) * np.float32(noise_sigma)
     return np.clip(out, 0.0, 1.0).astype(np.float32, copy=False)
+
+
+@dataclass
+class JitterConfig:
+    contrast: tuple[float, float] = (0.7, 1.3)  # gain about mid-grey
+    brightness: tuple[float, float] = (-0.12, 0.12)  # additive offset, image in [0, 1]
+    gamma: tuple[float, float] = (0.8, 1.25)  # exponent applied to the [0, 1] image first
+
+
+def jitter(image: np.ndarray, rng: np.random.Generator, cfg: JitterConfig) -> np.ndarray:
+    """Brightness/contrast/gamma jitter of one image.
+
+    Args:
+        image: (H, W) uint8.
+        rng: the step's generator; three draws (contrast, brightness, gamma) in that order.
+        cfg: the ranges.
+
+    Returns:
+        (H, W) float32 in [0, 1]: ``clip(a * (x ** g - 0.5) + 0.5 + b)``, x the image in [0, 1].
+    """
+    a = rng.uniform(*cfg.contrast)
+    b = rng.uniform(*cfg.brightness)
+    g = rng.uniform(*cfg.gamma)
+    x = np.clip(image.astype(np.float32) / 255.0, 0, 1) ** g
+    return np.clip(a * (x - 0.5) + 0.5 + b, 0.0, 1.0).astype(np.float32)
