@@ -100,3 +100,67 @@ def test_two_cpu_processes_train_in_lockstep_on_disjoint_shards(tmp_path):
     assert ids[1] <= set(range(4, 8)) | set(range(12, 16)) and len(ids[1]) == 6
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 3 and all(np.isfinite(r["des"]) for r in rows)
+
+
+FINETUNE_SCRIPT = textwrap.dedent("""
+    import json, os, sys, torch
+    from hybridpoint.models.hybrid_aliked import InferenceConfig
+    from hybridpoint.training import loop
+    from hybridpoint.training.finetune import FinetuneConfig, FinetuneObjective
+    shards, init, out = sys.argv[1], sys.argv[2], sys.argv[3]
+    torch.set_num_threads(1)
+    cfg = FinetuneConfig(variant="aliked-t16", init=init, shards=[shards], steps=2, num_points=40,
+                         fisheye_negatives=40, warmup=1, log_every=1, checkpoint_every=2,
+                         inference=InferenceConfig(fisheye_scale=1.5, threshold=0.0))
+    objective = FinetuneObjective(cfg)
+    seen = []
+    batches = objective.batches
+    def logged(run):  # the samples each rank trains on
+        for sample, rng in batches(run):
+            seen.append(sample["source/id"] if "source/id" in sample else str(sample["fisheye/image"].sum()))
+            yield sample, rng
+    objective.batches = logged
+    run = loop.run(objective, out, progress=False)
+    torch.save(run.model.state_dict(), os.path.join(out, "weights.rank%d.pt" % run.dist.rank))
+    with open(os.path.join(out, "seen.rank%d.json" % run.dist.rank), "w") as f:
+        json.dump(seen, f)
+    torch.distributed.destroy_process_group()
+""")
+
+
+def test_fine_tuning_runs_in_the_same_loop_over_two_cpu_processes(tmp_path):
+    """The fine-tuning objective under torchrun (gloo): the loop's DDP keeps the ranks' students
+    equal, each rank trains on its own samples, rank 0 writes the checkpoint and the metrics."""
+    import functools
+    import importlib.util
+    from pathlib import Path
+
+    from hybridpoint.models.aliked import AlikedNet
+
+    spec = importlib.util.spec_from_file_location("_eval_sets", Path(__file__).parent / "eval" / "test_evaluate.py")
+    ev = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ev)
+    shards = tmp_path / "hybrid"
+    make = functools.partial(ev.make_sample, real=False)
+    generate_set(shards, "hybrid", 4, make, {"test": "ddp"}, samples_per_shard=2)
+    torch.manual_seed(0)
+    init = tmp_path / "init.pth"
+    torch.save(AlikedNet("aliked-t16").state_dict(), init)
+    script = tmp_path / "ddp_finetune.py"
+    script.write_text(FINETUNE_SCRIPT)
+    out = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script)]
+    res = subprocess.run([*cmd, str(shards), str(init), str(out)], env=env, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    w0, w1 = torch.load(out / "weights.rank0.pt"), torch.load(out / "weights.rank1.pt")
+    assert w0.keys() == w1.keys() and all(torch.equal(w0[k], w1[k]) for k in w0)
+    start = torch.load(init)
+    assert not all(torch.equal(start[k], w0[k]) for k in start if start[k].is_floating_point())
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ckpt["step"] == 2 and all(torch.equal(ckpt["model"][k], w0[k]) for k in w0)
+    # step s: rank r trains on sample number 2 s + r of the permutation, so the 4 samples once each
+    seen = [json.loads((out / f"seen.rank{r}.json").read_text()) for r in (0, 1)]
+    assert len(seen[0]) == len(seen[1]) == 2 and len(set(seen[0]) | set(seen[1])) == 4
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2] and all(np.isfinite(r["desc"]) for r in rows)

@@ -209,3 +209,41 @@ def test_calibration_picks_best_allowed_threshold(tiny, tmp_path):
     # the keypoint counts fall with the threshold (a higher operating point keeps fewer)
     m = [r["matches"] for r in res["table"]]
     assert m[0] >= m[1] >= m[2]
+
+
+def test_a_non_finite_loss_stops_fine_tuning_and_keeps_the_last_good_checkpoint(tiny, tmp_path, monkeypatch):
+    """The loop's guard holds for the fine-tuning objective too: a NaN loss at step 3 stops the run
+    before the optimiser steps; the step-2 checkpoint stays."""
+    import hybridpoint.training.finetune as ft
+    from hybridpoint.training.loop import NonFiniteLoss
+
+    real, calls = ft.step_loss, {"n": 0}
+
+    def poisoned(*args, **kwargs):
+        calls["n"] += 1
+        loss, parts = real(*args, **kwargs)
+        if calls["n"] == 3:
+            loss, parts = loss * float("nan"), {**parts, "loss": float("nan")}
+        return loss, parts
+
+    monkeypatch.setattr(ft, "step_loss", poisoned)
+    with pytest.raises(NonFiniteLoss, match="step 3"):
+        finetune(cfg_for(tiny), tmp_path / "r", progress=False)
+    assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)["step"] == 2
+
+
+def test_jitter_ranges_come_from_the_config():
+    from hybridpoint.config import merge
+    from hybridpoint.training.augment import JitterConfig, jitter
+
+    img = np.arange(256, dtype=np.uint8).reshape(16, 16)
+    none = JitterConfig(contrast=(1.0, 1.0), brightness=(0.0, 0.0), gamma=(1.0, 1.0))
+    np.testing.assert_allclose(jitter(img, np.random.default_rng(0), none), img / 255.0, atol=1e-6)
+    brighter = JitterConfig(contrast=(1.0, 1.0), brightness=(0.1, 0.1), gamma=(1.0, 1.0))
+    np.testing.assert_allclose(
+        jitter(img, np.random.default_rng(0), brighter), np.clip(img / 255 + 0.1, 0, 1), atol=1e-6
+    )
+    out = jitter(img, np.random.default_rng(5), JitterConfig())
+    assert out.dtype == np.float32 and out.min() >= 0 and out.max() <= 1
+    cfg = merge(FinetuneConfig(), {"jitter": {"gamma": [0.9, 1.1]}})
+    assert cfg.jitter.gamma == (0.9, 1.1) and cfg.jitter.contrast == JitterConfig().contrast
