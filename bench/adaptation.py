@@ -1,6 +1,6 @@
 """Homographic Adaptation throughput: images labelled per second at N homographies per image.
 
-Times ``hybridpoint.adaptation.label_set`` (batched: warps by ``grid_sample`` on the
+Times ``hybridpoint.training.adaptation.label_set`` (batched: warps by ``grid_sample`` on the
 device, the detector on chunks of warped views, heatmaps warped back and averaged on
 the device) on a small ``images`` set, against a baseline measured in the same run
 that does the same work one view at a time on the CPU: ``cv2.warpPerspective`` of
@@ -27,12 +27,12 @@ import numpy as np
 import torch
 from _ratio import report  # bench/_ratio.py: the line make bench collects
 
-from hybridpoint.adaptation import AdaptationConfig, homographies_for, label_set, pixel_homography
 from hybridpoint.config import merge
 from hybridpoint.models.inference import HybridPoint
 from hybridpoint.models.net import build_model
 from hybridpoint.models.postprocess import logits_to_heatmap
 from hybridpoint.shards import generate_set
+from hybridpoint.training.adaptation import AdaptationConfig, homographies_for, label_set, pixel_homography
 
 
 def photo(index: int, size: int) -> dict:

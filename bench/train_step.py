@@ -80,8 +80,8 @@ def hybrid(index: int, size: int, k: int) -> dict:
 
 def random_labels(set_dir: Path, size: int, k: int, m: int = 256) -> Path:
     """Pseudo-label files with m random keypoints per image (the loss cost depends on counts, not values)."""
-    from hybridpoint.labels import write_labels
     from hybridpoint.shards import read_index
+    from hybridpoint.training.labels import write_labels
 
     out = set_dir / "labels" / "bench"
     rng = np.random.default_rng(0)

@@ -120,8 +120,8 @@ def test_hybrid_train(shapes, tmp_path):
 
 def test_hybrid_train_label(hybrid, tmp_path):
     from hybridpoint.cli.train import main
-    from hybridpoint.labels import label_path, read_label_info
     from hybridpoint.models import HybridPoint, build_model
+    from hybridpoint.training.labels import label_path, read_label_info
 
     ckpt = tmp_path / "det.pt"
     HybridPoint(build_model("tiny").eval()).save(ckpt)

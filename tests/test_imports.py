@@ -158,7 +158,8 @@ def test_the_cli_kit_is_on_the_ground_floor():
 
 TRAINING = ("hybridpoint.training", "hybridpoint.training.loop", "hybridpoint.training.cells")
 TRAINING += ("hybridpoint.training.finetune", "hybridpoint.training.schedule", "hybridpoint.training.augment")
-TRAINING += ("hybridpoint.training.checkpoint", "hybridpoint.adaptation", "hybridpoint.labels", "hybridpoint.losses")
+TRAINING += ("hybridpoint.training.checkpoint", "hybridpoint.training.adaptation", "hybridpoint.training.labels")
+TRAINING += ("hybridpoint.losses",)
 
 
 def _reach(g: dict, m: str) -> set:

@@ -1,7 +1,7 @@
 """`hybrid-train`: train the model, label shards by Homographic Adaptation, print model sizes, export ONNX.
 
 Only parses arguments and calls ``hybridpoint.training.cells.train``,
-``hybridpoint.training.finetune.finetune``, ``hybridpoint.adaptation.label_set``,
+``hybridpoint.training.finetune.finetune``, ``hybridpoint.training.adaptation.label_set``,
 ``hybridpoint.models.info`` and ``hybridpoint.models.export``. ``hybrid-train --shards ...``
 (no subcommand) means ``hybrid-train train --shards ...``.
 """
@@ -47,7 +47,7 @@ def cli():
 
 
 TRAIN = "hybridpoint.training.cells:TrainConfig"  # imported only for --help: the module imports torch
-ADAPT = "hybridpoint.adaptation:AdaptationConfig"
+ADAPT = "hybridpoint.training.adaptation:AdaptationConfig"
 FINETUNE = "hybridpoint.training.finetune:FinetuneConfig"
 
 
@@ -165,8 +165,8 @@ def label_cmd(set_dir, checkpoint, name, out, config_path, **_):
       hybrid-train label runs/images --checkpoint runs/det0/checkpoint.pt --name round1
       hybrid-train label runs/hybrid --checkpoint runs/det1/checkpoint.pt --num-homographies 100 --name round2
     """
-    from ..adaptation import AdaptationConfig, label_set
     from ..config import resolve
+    from ..training.adaptation import AdaptationConfig, label_set
 
     cfg = resolve(AdaptationConfig(), config_path, given_flags())
     click.echo(str(label_set(checkpoint, set_dir, out or Path(set_dir) / "labels" / name, cfg)))

@@ -10,8 +10,9 @@
 - ``schedule``: the learning-rate schedule (warm-up, then constant or cosine).
 - ``augment``: the photometric augmentations (nothing geometric).
 - ``checkpoint``: reading and writing training checkpoints, the RNG states.
+- ``adaptation``: Homographic Adaptation, the pseudo-labels the cell objective trains on
+  (``hybrid-train label``); ``labels``: their files, one per shard.
 
-Homographic Adaptation (``hybridpoint.adaptation``) and its label files
-(``hybridpoint.labels``) stand beside this package; the losses are ``hybridpoint.losses``.
+The losses are ``hybridpoint.losses``.
 The command line (``hybridpoint.cli.train``) imports this package, never the other way round.
 """

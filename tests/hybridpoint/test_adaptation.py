@@ -11,7 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from hybridpoint.adaptation import (
+from hybridpoint.config import merge, to_dict
+from hybridpoint.geometry.cameras import Equidistant
+from hybridpoint.io import InputError, sha256_file
+from hybridpoint.models.inference import HybridPoint
+from hybridpoint.models.net import build_model
+from hybridpoint.models.postprocess import logits_to_heatmap, select_keypoints
+from hybridpoint.shards import generate_set, read_index
+from hybridpoint.training.adaptation import (
     AdaptationConfig,
     HomographyRanges,
     adapt_heatmaps,
@@ -22,13 +29,6 @@ from hybridpoint.adaptation import (
     sample_adaptation_homographies,
     warp_images,
 )
-from hybridpoint.config import merge, to_dict
-from hybridpoint.geometry.cameras import Equidistant
-from hybridpoint.io import InputError, sha256_file
-from hybridpoint.models.inference import HybridPoint
-from hybridpoint.models.net import build_model
-from hybridpoint.models.postprocess import logits_to_heatmap, select_keypoints
-from hybridpoint.shards import generate_set, read_index
 
 CPU = torch.device("cpu")
 
@@ -218,7 +218,7 @@ def test_label_set_images_writes_per_shard_files_and_resumes(tmp_path, checkpoin
         mtimes.append((out / e["name"]).stat().st_mtime_ns)
     # the same labels for the first sample computed directly
     fn = detector_heatmap_fn(HybridPoint.load(checkpoint).net, CPU)
-    from hybridpoint.adaptation import homographies_for
+    from hybridpoint.training.adaptation import homographies_for
 
     direct = label_images(fn, _image_sample(0)["image"][None], None, homographies_for(0, 0, cfg)[None], cfg, CPU)[0]
     with h5py.File(out / index["shards"][0]["name"], "r") as f:
@@ -293,7 +293,7 @@ def test_label_set_refuses_shapes_sets(tmp_path, checkpoint):
 
 
 def test_erosion_matches_opencv_and_the_box_shortcut():
-    from hybridpoint.adaptation import _erode, _grid, _inside_box
+    from hybridpoint.training.adaptation import _erode, _grid, _inside_box
 
     rng = np.random.default_rng(0)
     m = (cv2.GaussianBlur(rng.random((40, 48)), (0, 0), 3) > 0.5).astype(np.float32)

@@ -12,8 +12,8 @@ import numpy as np
 import torch
 
 from hybridpoint.geometry.cameras import Equidistant
-from hybridpoint.labels import write_labels
 from hybridpoint.shards import generate_set, read_index
+from hybridpoint.training.labels import write_labels
 
 SCRIPT = textwrap.dedent("""
     import os, sys, torch

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from hybridpoint.io import InputError
-from hybridpoint.labels import LabelReader, check_labels, pad_keypoints, read_label_info, write_labels
 from hybridpoint.shards import ShardSet, generate_set, read_index
+from hybridpoint.training.labels import LabelReader, check_labels, pad_keypoints, read_label_info, write_labels
 
 
 def test_pad_keypoints_sorts_by_score_and_pads_with_nan():

@@ -14,10 +14,10 @@ from hybridpoint.geometry.homography import HomographyConfig, sample_view
 from hybridpoint.geometry.mapping import fisheye_to_perspective
 from hybridpoint.geometry.warp import render_perspective
 from hybridpoint.io import InputError
-from hybridpoint.labels import pad_keypoints, write_labels
 from hybridpoint.models.inference import read_checkpoint
 from hybridpoint.shards import generate_set, read_index
 from hybridpoint.training.cells import EpochBatchSampler, TrainConfig, run_training, train
+from hybridpoint.training.labels import pad_keypoints, write_labels
 from hybridpoint.training.loop import NonFiniteLoss
 
 CAMERA = Equidistant(width=64, height=64, fx=64 / np.pi, fy=64 / np.pi, cx=31.5, cy=31.5, fov_deg=180.0)
@@ -307,8 +307,8 @@ def test_model_info_counts_parameters(capsys):
 
 
 def test_every_shipped_config_loads(repo_dir):
-    from hybridpoint.adaptation import AdaptationConfig
     from hybridpoint.config import from_file
+    from hybridpoint.training.adaptation import AdaptationConfig
 
     paths = sorted((repo_dir / "configs").glob("*.toml"))
     assert len(paths) >= 5
@@ -336,7 +336,7 @@ def test_the_paper_chain_train_label_train(shapes_set, hybrid_set, tmp_path):
     """MagicPoint on shapes -> Homographic Adaptation of an images set -> detector round on its labels."""
     import cv2
 
-    from hybridpoint.adaptation import AdaptationConfig, label_set
+    from hybridpoint.training.adaptation import AdaptationConfig, label_set
 
     det0 = train(config([shapes_set], steps=2), tmp_path / "det0")
     images = tmp_path / "images"

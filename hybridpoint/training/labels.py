@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import InputError, atomic_path
+from ..io import InputError, atomic_path
 
 FORMAT = "hybridpoint-labels"
 VERSION = 1
