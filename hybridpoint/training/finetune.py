@@ -3,13 +3,12 @@
 This is the objective of the shipped model (models/README.md), beside the paper's
 from-scratch cell objective (``training.cells``); both run in the one loop
 (``training.loop``: DDP under torchrun, the non-finite guard, exact resume, metrics,
-SIGTERM). It is a deviation from the paper: the
-network is ALIKED (pretrained on perspective images, not trained from synthetic
-shapes), and the losses are written for a dense score map and sparse descriptors
-instead of the 65-way cell classifier. What it keeps from the paper is the point of
-it: every fisheye image is paired with K perspective views through the stored hybrid
-homographies (x2 ~ K H r), and the same network learns to detect and describe the
-same points in both.
+SIGTERM). It is a deviation from the paper: the network is ALIKED (pretrained on
+perspective images, not trained from synthetic shapes), and the losses are written for
+a dense score map and sparse descriptors instead of the 65-way cell classifier. What it
+keeps from the paper is the point of it: every fisheye image is paired with K
+perspective views through the stored hybrid homographies (x2 ~ K H r), and the same
+network learns to detect and describe the same points in both.
 
 One step, for one hybrid sample (fisheye F, views V_1..V_K with K_k, H_k):
 
