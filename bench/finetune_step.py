@@ -1,6 +1,6 @@
 """Fine-tuning step time of the shipped recipe: the fast path against the reference, same run.
 
-One step of ``hybrid-train finetune`` (``hybridpoint.finetune.step_loss``, backward, the
+One step of ``hybrid-train finetune`` (``hybridpoint.training.finetune.step_loss``, backward, the
 gradient clip, Adam) at the shipped recipe's sizes: a 320 px fisheye image of a real scene
 (a cube map of data/cubemaps through the pipeline's own commands, ``pipelines.shipped``'s
 training camera), upsampled by the recipe's x2, and 2 of its 5 320 px perspective views. Two
@@ -33,9 +33,9 @@ import numpy as np
 import torch
 from _ratio import report  # bench/_ratio.py: the line make bench collects
 
-from hybridpoint.finetune import FinetuneConfig, _load_init, _sample_rng, step_loss
 from hybridpoint.models.aliked import AlikedNet
 from hybridpoint.shards import ShardSet
+from hybridpoint.training.finetune import FinetuneConfig, _load_init, _sample_rng, step_loss
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -9,7 +9,7 @@ command that takes a checkpoint takes these.
 
 ``extract(images, fisheye=...)``: images flagged as fisheye are upsampled by
 ``inference.fisheye_scale`` before detection and their keypoints mapped back to the
-input's pixels; the network was trained that way (``hybridpoint.finetune``).
+input's pixels; the network was trained that way (``hybridpoint.training.finetune``).
 """
 
 from __future__ import annotations
