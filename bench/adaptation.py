@@ -28,8 +28,8 @@ import torch
 from _ratio import report  # bench/_ratio.py: the line make bench collects
 
 from hybridpoint.config import merge
-from hybridpoint.models.inference import HybridPoint
-from hybridpoint.models.net import build_model
+from hybridpoint.models.paper.model import HybridPoint
+from hybridpoint.models.paper.net import build_model
 from hybridpoint.models.postprocess import logits_to_heatmap
 from hybridpoint.shards import generate_set
 from hybridpoint.training.adaptation import AdaptationConfig, homographies_for, label_set, pixel_homography

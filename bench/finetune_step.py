@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from _ratio import report  # bench/_ratio.py: the line make bench collects
 
-from hybridpoint.models.aliked import AlikedNet
+from hybridpoint.models.aliked.net import AlikedNet
 from hybridpoint.shards import ShardSet
 from hybridpoint.training.finetune import FinetuneConfig, _load_init, _sample_rng, step_loss
 

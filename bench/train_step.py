@@ -9,7 +9,7 @@ computed in the loader workers). The first step (warm-up: allocator, autotuning)
 out of the averages.
 
 Model FLOP utilisation (MFU): model FLOPs per step = 3 x forward FLOPs (forward +
-backward ~ 2 x forward) x batch, the forward FLOPs from ``hybridpoint.models.info``
+backward ~ 2 x forward) x batch, the forward FLOPs from ``hybridpoint.models.paper.info``
 (convolutions only); divided by the step time, and by the matmul FLOP/s measured in
 this same run (a square fp32 matmul on CPU, bf16 on GPU when amp is on). The printed
 ratio is that utilisation: achieved model FLOP/s over the matmul baseline.
@@ -35,7 +35,7 @@ import torch
 from _ratio import report  # bench/_ratio.py: the line make bench collects
 
 from hybridpoint.config import merge
-from hybridpoint.models.info import model_summary
+from hybridpoint.models.paper.info import model_summary
 from hybridpoint.shards import generate_set
 from hybridpoint.training.cells import TrainConfig, train
 

@@ -310,8 +310,8 @@ def install_model(ckpt: Path | None, calibration: Path, label: str, dest: Path =
 
     from hybridpoint.eval.base import ALIKED_FLOOR
     from hybridpoint.models import read_checkpoint
+    from hybridpoint.models.aliked.model import HybridAliked
     from hybridpoint.models.checkpoint import save_checkpoint
-    from hybridpoint.models.hybrid_aliked import HybridAliked
 
     cal = json.loads(calibration.read_text())
     chosen = cal["methods"][label]

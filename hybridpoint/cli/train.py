@@ -2,7 +2,7 @@
 
 Only parses arguments and calls ``hybridpoint.training.cells.train``,
 ``hybridpoint.training.finetune.finetune``, ``hybridpoint.training.adaptation.label_set``,
-``hybridpoint.models.info`` and ``hybridpoint.models.export``. ``hybrid-train --shards ...``
+``hybridpoint.models.paper.info`` and ``hybridpoint.models.aliked.export``. ``hybrid-train --shards ...``
 (no subcommand) means ``hybrid-train train --shards ...``.
 """
 
@@ -331,8 +331,8 @@ def model_info_cmd(presets, size, as_json):
     Example:
       hybrid-train model-info --preset paper --size 320
     """
-    from ..models.info import format_summary, model_summary
-    from ..models.presets import PRESETS
+    from ..models.paper.info import format_summary, model_summary
+    from ..models.paper.presets import PRESETS
 
     summaries = [model_summary(p, size) for p in (presets or PRESETS)]
     if as_json:
@@ -366,7 +366,7 @@ def export_cmd(onnx_path, checkpoint, height, width, dynamic, max_keypoints):
       hybrid-train export --onnx hybridpoint.onnx
       hybrid-train export --onnx hp-480x640.onnx --height 480 --width 640 --checkpoint runs/ft/calibrated.pt
     """
-    from ..models.export import check_size, export_onnx
+    from ..models.aliked.export import check_size, export_onnx
 
     size = check_size(height, width, dynamic)
     click.echo(str(export_onnx(onnx_path, checkpoint, size, max_keypoints)))

@@ -135,7 +135,7 @@ class HybridPointMethod(Method):
         self.cfg = cfg or MethodConfig()
         self.name = name
         if published:  # the published weights with the shipped model's inference rule (the untrained start)
-            from ..models.hybrid_aliked import HybridAliked, published_weights
+            from ..models.aliked.model import HybridAliked, published_weights
 
             self.checkpoint = published_weights(published)
             self.model = HybridAliked.published(published, self._shipped_inference(), torch_device(self.cfg.device))
@@ -156,7 +156,7 @@ class HybridPointMethod(Method):
         """The shipped checkpoint's inference rule (its fisheye scale, threshold, NMS), or the default
         InferenceConfig when the shipped weights are absent."""
         from ..models import read_checkpoint, shipped_checkpoint
-        from ..models.hybrid_aliked import InferenceConfig
+        from ..models.aliked.model import InferenceConfig
 
         path = shipped_checkpoint()
         return InferenceConfig(**read_checkpoint(path)["inference"]) if path.is_file() else InferenceConfig()

@@ -14,7 +14,7 @@ from tqdm import tqdm
 from ..geometry.cameras import camera_from_json
 from ..io import InputError
 from ..models import read_checkpoint
-from ..models.hybrid_aliked import HybridAliked
+from ..models.aliked.model import HybridAliked
 from ..shards import ShardSet
 from . import metrics
 from .evaluate import view_mapping

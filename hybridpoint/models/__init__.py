@@ -7,12 +7,13 @@ inference API of every model family (models/extractor.py: the contract and the r
 model's, are imported here so that the registry holds both).
 """
 
-from .extractor import FAMILIES, Extractor, extractor_class, register_family
-from .hybrid_aliked import HybridAliked
-from .inference import HybridPoint, PaperInference, checkpoint_dict, read_checkpoint, shipped_checkpoint
-from .info import format_summary, model_summary
-from .net import HybridPointNet, build_model
-from .presets import CELL, PRESETS, ModelConfig, model_config
+from .aliked.model import HybridAliked
+from .checkpoint import shipped_checkpoint
+from .extractor import FAMILIES, Extractor, extractor_class, read_checkpoint, register_family
+from .paper.info import format_summary, model_summary
+from .paper.model import HybridPoint, PaperInference, checkpoint_dict
+from .paper.net import HybridPointNet, build_model
+from .paper.presets import CELL, PRESETS, ModelConfig, model_config
 
 __all__ = [
     "CELL",

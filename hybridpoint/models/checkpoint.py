@@ -1,7 +1,7 @@
 """What every model family's checkpoints share: the format tag and version, the shipped
 checkpoint's path, the wrapper prefixes a DDP or ``torch.compile`` state dict carries, and
 the conversion of one input image to a (1, H, W) float tensor. A leaf of
-``hybridpoint.models``: ``inference`` (the paper's family) and ``hybrid_aliked`` (the
+``hybridpoint.models``: ``paper.model`` (the paper's family) and ``aliked.model`` (the
 shipped family) both import it, and neither imports the other at module level.
 """
 

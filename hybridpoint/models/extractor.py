@@ -4,8 +4,8 @@ A model family is one ``Extractor`` subclass decorated with ``@register_family(n
 ``FAMILIES`` maps the checkpoint's ``model_config["family"]`` (absent: ``"hybridpoint"``,
 the paper's network) to its class, and ``Extractor.load`` (also spelled
 ``HybridPoint.load``) reads a checkpoint and builds the class its family names. The
-families: ``hybridpoint`` (``inference.HybridPoint``, the paper's ResNet-18 family) and
-``aliked`` (``hybrid_aliked.HybridAliked``, the shipped model's). ``hybridpoint.models``
+families: ``hybridpoint`` (``paper.model.HybridPoint``, the paper's ResNet-18 family) and
+``aliked`` (``aliked.model.HybridAliked``, the shipped model's). ``hybridpoint.models``
 imports both, so importing anything of the package fills the registry.
 
 The contract (the same signature and return for every family)::

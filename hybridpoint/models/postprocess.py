@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from .presets import CELL
+from .paper.presets import CELL
 
 
 def logits_to_heatmap(logits: torch.Tensor, cell: int = CELL) -> torch.Tensor:

@@ -426,6 +426,6 @@ def label_set(checkpoint: str | Path, set_dir: str | Path, out_dir: str | Path, 
 
 def load_detector(checkpoint: str | Path, device: torch.device) -> torch.nn.Module:
     """The network of a hybridpoint checkpoint (format per docs/architecture.md), on ``device``."""
-    from ..models.inference import HybridPoint
+    from ..models.paper.model import HybridPoint
 
     return HybridPoint.load(checkpoint, device=device).net.eval()

@@ -241,7 +241,7 @@ class EpochBatchSampler(torch.utils.data.Sampler):
 
 def _check_image_sizes(set_dir, ds) -> None:
     """InputError (before anything is written) for stored images the network cannot take."""
-    from ..models.net import CELL
+    from ..models.paper.net import CELL
 
     if len(ds) == 0:
         return
@@ -319,8 +319,8 @@ def make_loader(dataset, cfg: TrainConfig, dist_info: DistInfo, device: torch.de
 
 def build_network(cfg: TrainConfig) -> nn.Module:
     """A fresh network of preset ``cfg.model``, or the architecture and weights of ``cfg.init``."""
-    from ..models.inference import HybridPoint
-    from ..models.net import build_model
+    from ..models.paper.model import HybridPoint
+    from ..models.paper.net import build_model
 
     if not cfg.init:
         return build_model(cfg.model)
@@ -409,7 +409,7 @@ def compute_losses(
 
 def _check_architecture(path: Path, ckpt: dict, net: nn.Module, cfg: TrainConfig) -> None:
     """InputError if the checkpoint holds another network than the run's config builds."""
-    from ..models.presets import model_config, preset_name
+    from ..models.paper.presets import model_config, preset_name
 
     have = getattr(net, "config", None)
     if have is None or ckpt["model_config"] == have.to_dict():
@@ -484,7 +484,7 @@ class CellObjective(loop.Objective):
         ``data_position`` (the sampler's order is a function of (seed, rank, epoch): the position
         is the data state)."""
         from ..config import to_dict
-        from ..models.inference import checkpoint_dict
+        from ..models.paper.model import checkpoint_dict
 
         epoch, batch = self.sampler.position(run.step)
         position = {"step": run.step, "epoch": epoch, "batch": batch}

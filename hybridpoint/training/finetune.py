@@ -53,7 +53,7 @@ import torch.nn as nn
 
 from ..geometry.warp import down_coords, up_coords, upsample
 from ..io import InputError
-from ..models.hybrid_aliked import InferenceConfig
+from ..models.aliked.model import InferenceConfig
 from . import loop
 from .augment import JitterConfig, jitter
 from .loop import DistInfo, TrainRun
@@ -100,7 +100,7 @@ class FinetuneConfig:
 
 
 def _load_init(net, cfg: FinetuneConfig) -> str:
-    from ..models.hybrid_aliked import published_weights
+    from ..models.aliked.model import published_weights
     from .checkpoint import read_weights
 
     path = Path(cfg.init) if cfg.init else published_weights(cfg.variant)
@@ -123,7 +123,7 @@ def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.rando
 
     from ..geometry.cameras import camera_from_json
     from ..geometry.mapping import fisheye_to_perspective, perspective_to_fisheye
-    from ..models.aliked import detect
+    from ..models.aliked.net import detect
 
     s = cfg.inference.fisheye_scale
     camera = camera_from_json(sample["fisheye/camera"])
@@ -256,7 +256,7 @@ class FinetuneObjective(loop.Objective):
     def build(self, dist: DistInfo, device: torch.device, run_dir: Path) -> TrainRun:
         import copy
 
-        from ..models.aliked import AlikedNet
+        from ..models.aliked.net import AlikedNet
         from ..shards import ShardSet
 
         cfg = self.cfg
@@ -310,7 +310,7 @@ class FinetuneObjective(loop.Objective):
     def checkpoint(self, run: TrainRun, state: dict) -> dict:
         """The shipped family's checkpoint dict (with the ``recipe``) and the loop's state."""
         from ..config import to_dict
-        from ..models.hybrid_aliked import HybridAliked
+        from ..models.aliked.model import HybridAliked
 
         return {**HybridAliked(run.model, self.cfg.inference).checkpoint_dict(recipe=to_dict(self.cfg)), **state}
 

@@ -14,8 +14,8 @@ import torch
 from hybridpoint.config import merge, to_dict
 from hybridpoint.geometry.cameras import Equidistant
 from hybridpoint.io import InputError, sha256_file
-from hybridpoint.models.inference import HybridPoint
-from hybridpoint.models.net import build_model
+from hybridpoint.models.paper.model import HybridPoint
+from hybridpoint.models.paper.net import build_model
 from hybridpoint.models.postprocess import logits_to_heatmap, select_keypoints
 from hybridpoint.shards import generate_set, read_index
 from hybridpoint.training.adaptation import (

@@ -85,7 +85,7 @@ def test_two_cpu_processes_train_in_lockstep_on_disjoint_shards(tmp_path):
     w1 = torch.load(out / "weights.rank1.pt")
     assert w0.keys() == w1.keys() and all(torch.equal(w0[k], w1[k]) for k in w0)
     # trained: the weights differ from a fresh model of the same seed
-    from hybridpoint.models.net import build_model
+    from hybridpoint.models.paper.net import build_model
 
     torch.manual_seed(4)
     fresh = build_model("tiny").state_dict()
@@ -104,7 +104,7 @@ def test_two_cpu_processes_train_in_lockstep_on_disjoint_shards(tmp_path):
 
 FINETUNE_SCRIPT = textwrap.dedent("""
     import json, os, sys, torch
-    from hybridpoint.models.hybrid_aliked import InferenceConfig
+    from hybridpoint.models.aliked.model import InferenceConfig
     from hybridpoint.training import loop
     from hybridpoint.training.finetune import FinetuneConfig, FinetuneObjective
     shards, init, out = sys.argv[1], sys.argv[2], sys.argv[3]
@@ -135,7 +135,7 @@ def test_fine_tuning_runs_in_the_same_loop_over_two_cpu_processes(tmp_path):
     import importlib.util
     from pathlib import Path
 
-    from hybridpoint.models.aliked import AlikedNet
+    from hybridpoint.models.aliked.net import AlikedNet
 
     spec = importlib.util.spec_from_file_location("_eval_sets", Path(__file__).parent / "eval" / "test_evaluate.py")
     ev = importlib.util.module_from_spec(spec)

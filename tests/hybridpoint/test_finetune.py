@@ -15,8 +15,8 @@ from hybridpoint.geometry.cameras import camera_from_json
 from hybridpoint.geometry.mapping import perspective_to_fisheye
 from hybridpoint.io import InputError
 from hybridpoint.models import HybridPoint
-from hybridpoint.models.aliked import AlikedNet
-from hybridpoint.models.hybrid_aliked import InferenceConfig
+from hybridpoint.models.aliked.model import InferenceConfig
+from hybridpoint.models.aliked.net import AlikedNet
 from hybridpoint.shards import ShardSet, generate_set
 from hybridpoint.training.finetune import FinetuneConfig, finetune, step_loss
 
@@ -155,7 +155,7 @@ def test_not_forgetting_terms_vanish_at_the_start(tiny):
 )
 def test_descriptor_loss_falls_from_published_weights(tiny):
     """Overfitting one sample from the published ALIKED-t16: the descriptor loss falls."""
-    from hybridpoint.models.hybrid_aliked import published_weights
+    from hybridpoint.models.aliked.model import published_weights
 
     cfg = cfg_for(tiny, photometric=False, frozen=())
     s = ShardSet(tiny[0], kind="hybrid").sample(1)

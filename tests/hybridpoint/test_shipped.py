@@ -17,7 +17,7 @@ from hybridpoint.eval.methods import MethodConfig, OpenCVMethod
 from hybridpoint.geometry.cameras import camera_from_json
 from hybridpoint.geometry.mapping import fisheye_to_perspective
 from hybridpoint.models import HybridPoint, shipped_checkpoint
-from hybridpoint.models.hybrid_aliked import HybridAliked
+from hybridpoint.models.aliked.model import HybridAliked
 
 EX = REPO / "data" / "examples"
 

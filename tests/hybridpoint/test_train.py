@@ -14,7 +14,7 @@ from hybridpoint.geometry.homography import HomographyConfig, sample_view
 from hybridpoint.geometry.mapping import fisheye_to_perspective
 from hybridpoint.geometry.warp import render_perspective
 from hybridpoint.io import InputError
-from hybridpoint.models.inference import read_checkpoint
+from hybridpoint.models.extractor import read_checkpoint
 from hybridpoint.shards import generate_set, read_index
 from hybridpoint.training.cells import EpochBatchSampler, TrainConfig, run_training, train
 from hybridpoint.training.labels import pad_keypoints, write_labels
@@ -297,7 +297,7 @@ def test_images_sets_need_labels_and_joint_needs_hybrid(shapes_set, tmp_path):
 
 def test_model_info_counts_parameters(capsys):
     from hybridpoint.cli.train import main
-    from hybridpoint.models.net import build_model
+    from hybridpoint.models.paper.net import build_model
 
     with pytest.raises(SystemExit) as e:
         main(["model-info", "--preset", "tiny", "--json"])

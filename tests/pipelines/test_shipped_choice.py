@@ -58,7 +58,7 @@ def test_checkpoint_labels():
 def test_installing_the_start_gives_the_calibrated_keypoints(tmp_path):
     from hybridpoint.eval.base import ALIKED_FLOOR
     from hybridpoint.models import HybridPoint
-    from hybridpoint.models.hybrid_aliked import HybridAliked
+    from hybridpoint.models.aliked.model import HybridAliked
 
     cal = tmp_path / "calibration.json"
     cal.write_text(json.dumps({"methods": {"start": entry(0.3, variant="start@1.5", scale=1.5, threshold=0.15)}}))

@@ -391,7 +391,7 @@ def inputs(tmp_path_factory, hook_dir) -> Path:
 
     import torch
 
-    from hybridpoint.models.aliked import AlikedNet
+    from hybridpoint.models.aliked.net import AlikedNet
 
     torch.manual_seed(0)
     torch.save(AlikedNet("aliked-t16").state_dict(), b / "init.pth")

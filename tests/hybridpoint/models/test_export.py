@@ -78,7 +78,7 @@ def model():
 
 @pytest.fixture(scope="module")
 def dynamic_file(tmp_path_factory):
-    from hybridpoint.models.export import export_onnx
+    from hybridpoint.models.aliked.export import export_onnx
 
     return export_onnx(tmp_path_factory.mktemp("onnx") / "hybridpoint.onnx")
 
@@ -91,7 +91,7 @@ def dynamic_file(tmp_path_factory):
     ids=["fisheye256-at-scale2", "perspective320", "fisheye256-at-scale1"],
 )
 def test_dynamic_export_equals_the_torch_model(model, dynamic_file, name, size, fisheye):
-    from hybridpoint.models.export import onnx_extract
+    from hybridpoint.models.aliked.export import onnx_extract
 
     img = example(name, size)
     sess = session(dynamic_file)
@@ -111,7 +111,7 @@ def test_dynamic_export_equals_the_torch_model(model, dynamic_file, name, size, 
 @needs_onnx
 @pytest.mark.soak
 def test_metadata_holds_the_inference_rule(model, dynamic_file):
-    from hybridpoint.models.export import read_metadata
+    from hybridpoint.models.aliked.export import read_metadata
 
     meta = read_metadata(dynamic_file)
     assert meta == read_metadata(session(dynamic_file))
@@ -132,7 +132,7 @@ def test_metadata_holds_the_inference_rule(model, dynamic_file):
 @needs_onnx
 @pytest.mark.soak
 def test_fixed_size_export_by_the_command(model, tmp_path, capsys):
-    from hybridpoint.models.export import onnx_extract, read_metadata
+    from hybridpoint.models.aliked.export import onnx_extract, read_metadata
 
     out = tmp_path / "sub" / "hp-160x200.onnx"
     assert export_cli("--onnx", out, "--height", 160, "--width", 200, "--max-keypoints", 50) == 0

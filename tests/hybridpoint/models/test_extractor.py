@@ -17,7 +17,7 @@ import torch
 from hybridpoint.geometry.warp import down_coords, upsample
 from hybridpoint.io import InputError
 from hybridpoint.models import FAMILIES, Extractor, HybridAliked, HybridPoint, extractor_class, register_family
-from hybridpoint.models.aliked import detect
+from hybridpoint.models.aliked.net import detect
 from hybridpoint.models.postprocess import sample_descriptors
 
 REPO = Path(__file__).resolve().parents[3]

@@ -140,7 +140,7 @@ def test_load_errors(tmp_path):
 
 
 def test_inference_copy_folds_batch_norm_and_follows_weight_changes():
-    from hybridpoint.models.inference import fold_batch_norm
+    from hybridpoint.models.paper.model import fold_batch_norm
 
     torch.manual_seed(1)
     m = HybridPoint("tiny").eval()

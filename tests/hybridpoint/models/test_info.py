@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from hybridpoint.models import model_summary
-from hybridpoint.models.info import format_summary
+from hybridpoint.models.paper.info import format_summary
 
 
 def _resnet_layers(widths, head, dim, size):

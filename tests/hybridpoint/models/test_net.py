@@ -10,7 +10,7 @@ from torch import nn
 from hybridpoint.config import merge
 from hybridpoint.io import InputError
 from hybridpoint.models import PRESETS, ModelConfig, build_model, model_config
-from hybridpoint.models.encoder import BasicBlock
+from hybridpoint.models.paper.encoder import BasicBlock
 
 
 def _conv_resolutions(encoder: nn.Module, size: int):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..io import InputError
+from ...io import InputError
 from .encoder import build_encoder
 from .heads import DescriptorHead, DetectorHead
 from .presets import CELL, ModelConfig, model_config

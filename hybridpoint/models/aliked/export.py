@@ -66,9 +66,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..io import InputError, atomic_path
-from .aliked import SDDH, AlikedNet
-from .checkpoint import to_float_image
+from ...io import InputError, atomic_path
+from ..checkpoint import to_float_image
+from .net import SDDH, AlikedNet
 
 ONNX_FORMAT = "hybridpoint-onnx"
 ONNX_FORMAT_VERSION = 1
@@ -284,9 +284,9 @@ def export_onnx(
     ``size`` (H, W): a fixed input size; None: any H and W (``MIN_SIDE``..``MAX_SIDE``).
     ``model``: an already loaded ``HybridAliked`` instead of ``checkpoint``.
     """
-    from .checkpoint import shipped_checkpoint
-    from .hybrid_aliked import HybridAliked
-    from .inference import HybridPoint
+    from ..checkpoint import shipped_checkpoint
+    from ..paper.model import HybridPoint
+    from .model import HybridAliked
 
     if max_keypoints < 1:
         raise InputError(f"--max-keypoints: expected a positive number, got {max_keypoints}")

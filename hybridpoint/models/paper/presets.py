@@ -21,8 +21,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from ..config import merge, to_dict
-from ..io import InputError
+from ...config import merge, to_dict
+from ...io import InputError
 
 CELL = 8  # every model downsamples by three 2x2 pools: one detector/descriptor cell = 8x8 pixels
 

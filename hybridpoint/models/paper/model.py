@@ -19,19 +19,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..io import InputError
-from .checkpoint import (  # noqa: F401  (CHECKPOINT_*, shipped_checkpoint: re-exported, importers use them here)
+from ...io import InputError
+from ..checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
-    SHIPPED_NAME,
-    save_checkpoint,
-    shipped_checkpoint,
     strip_prefixes,
-    to_float_image,
 )
-from .extractor import PAPER_FAMILY, Extractor, read_checkpoint, register_family  # noqa: F401  (read_checkpoint: re-exported)
+from ..extractor import PAPER_FAMILY, Extractor, register_family
+from ..postprocess import logits_to_heatmap, sample_descriptors, select_keypoints
 from .net import HybridPointNet, build_model
-from .postprocess import logits_to_heatmap, sample_descriptors, select_keypoints
 from .presets import CELL, ModelConfig, model_config
 
 

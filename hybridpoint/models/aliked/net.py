@@ -29,9 +29,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..io import InputError
+from ...io import InputError
+from ..postprocess import select_keypoints
 from .deform import deform_conv2d
-from .postprocess import select_keypoints
 
 # c1, c2, c3, c4, dim, K (SDDH patch), M (SDDH sample positions), as published
 VARIANTS: dict[str, tuple[int, int, int, int, int, int, int]] = {

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..geometry.warp import down_coords, upsample
-from ..io import InputError
-from .aliked import FAMILY, AlikedNet, aliked_config, detect, fold_batch_norm
-from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint, strip_prefixes
-from .extractor import Extractor, register_family
+from ...geometry.warp import down_coords, upsample
+from ...io import InputError
+from ..checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint, strip_prefixes
+from ..extractor import Extractor, register_family
+from .net import FAMILY, AlikedNet, aliked_config, detect, fold_batch_norm
 
 # Detection thresholds a calibration tries on the family's score (a sigmoid map; the published
 # default is 0.2, the shipped model's 0.15), and the floor below them that their features are
