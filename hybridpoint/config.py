@@ -31,7 +31,7 @@ import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
-from .io import InputError
+from .io import InputError, read_json
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -137,12 +137,7 @@ def load_toml(path: str | Path) -> dict:
 def from_file(base: T, path: str | Path) -> T:
     """Merge a TOML or JSON file over ``base``."""
     path = Path(path)
-    if path.suffix == ".json":
-        from .io import read_json
-
-        data = read_json(path)
-    else:
-        data = load_toml(path)
+    data = read_json(path) if path.suffix == ".json" else load_toml(path)
     return merge(base, data, str(path))
 
 

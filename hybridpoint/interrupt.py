@@ -213,8 +213,9 @@ def pool_map(ctx, processes: int, fn, items, initializer=None, initargs=(), on_w
     locks (SIGKILL, a scheduler's SIGTERM to the group), where ``Pool.terminate`` can wait
     for such a lock, or for a worker blocked on it, forever. The temporaries of the units
     in progress are the caller's to remove."""
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures import TimeoutError as FutureTimeout
+    # every CLI imports interrupt; multiprocessing (with the executor) only when a pool runs
+    from concurrent.futures import ProcessPoolExecutor  # off the start-up path: multiprocessing
+    from concurrent.futures import TimeoutError as FutureTimeout  # off the start-up path: multiprocessing
 
     # The workers start while the futures are submitted, with SIGINT ignored: SIG_IGN is the
     # one disposition a new process keeps (a handler is reset, and so is the signal mask of

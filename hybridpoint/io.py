@@ -8,11 +8,15 @@ final name, and a rerun can treat "the final name exists" as "this part is done"
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
 import re
+import stat
+import struct
 import tempfile
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -144,9 +148,6 @@ _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0
 def check_file(path: str | os.PathLike, what: str = "file") -> Path:
     """``path`` as a Path if it is a regular file (symlinks followed); InputError naming the
     problem otherwise: not found, a folder, a broken symlink or a symlink loop."""
-    import errno
-    import stat
-
     path = Path(path)
     try:
         st = os.stat(path)
@@ -174,8 +175,6 @@ def _refuse_pixels(path: Path, kind: str, w: int, h: int) -> None:
 
 def _png_header(path: Path, head: bytes, tail: bytes) -> tuple[int, int]:
     """(width, height) of a PNG from its first 26 and last 12 bytes; InputError for what we don't read."""
-    import struct
-
     if len(head) < 26 or head[12:16] != b"IHDR":
         raise InputError(f"{path}: truncated PNG (no IHDR chunk)")
     w, h, depth, colour = struct.unpack(">IIBB", head[16:26])
@@ -193,9 +192,6 @@ def _png_header(path: Path, head: bytes, tail: bytes) -> tuple[int, int]:
 
 def _png_chunks(path: Path, data: bytes) -> None:
     """InputError for a PNG whose chunks do not all reach IEND with correct CRCs."""
-    import struct
-    import zlib
-
     pos = 8
     while pos + 12 <= len(data):
         n, kind = struct.unpack(">I4s", data[pos : pos + 8])
@@ -212,8 +208,6 @@ def _png_chunks(path: Path, data: bytes) -> None:
 
 def _jpeg_header(path: Path, read) -> tuple[int, int]:
     """(width, height) of a JPEG from its first frame header; ``read(offset, n)`` gives bytes."""
-    import struct
-
     pos = 2
     while True:
         m = read(pos, 4)
@@ -270,7 +264,7 @@ def read_image(path: str | os.PathLike, grayscale: bool = False) -> np.ndarray:
     ``MAX_IMAGE_PIXELS`` pixels, 16-bit samples, an alpha channel, a palette PNG, a CMYK
     JPEG. PNG chunks are CRC-checked, so a corrupt file is named here, not by the decoder.
     """
-    import cv2
+    import cv2  # off the start-up path: cv2 (every CLI imports io, through clikit)
 
     path = check_file(path)
     data = path.read_bytes()
@@ -299,8 +293,6 @@ def read_image(path: str | os.PathLike, grayscale: bool = False) -> np.ndarray:
 
 def png_size(path: str | os.PathLike) -> tuple[int, int] | None:
     """(width, height) from a PNG header without decoding; None if not a PNG."""
-    import struct
-
     with open(path, "rb") as f:
         head = f.read(24)
     if len(head) < 24 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
@@ -337,7 +329,7 @@ PNG_MODES = ("level", "fast")
 
 def png_params(compression: int = 3, mode: str = "level") -> list[int]:
     """``cv2.imencode`` parameters of a PNG encoder (see ``PNG_MODES``)."""
-    import cv2
+    import cv2  # off the start-up path: cv2 (every CLI imports io, through clikit)
 
     if mode not in PNG_MODES:
         raise ValueError(f"PNG mode must be one of {', '.join(PNG_MODES)}, got {mode!r}")
@@ -354,7 +346,7 @@ def encode_png(image: np.ndarray, compression: int = 3, mode: str = "level") -> 
     """(H, W) gray or (H, W, 3) RGB uint8 -> PNG bytes. Same input, same bytes.
 
     Releases the GIL while it encodes (``cv2.imencode``), so it can run in a thread."""
-    import cv2
+    import cv2  # off the start-up path: cv2 (every CLI imports io, through clikit)
 
     img = image
     if img.ndim == 3:

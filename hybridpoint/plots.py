@@ -13,9 +13,10 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from .io import InputError
+from .io import InputError, atomic_path
 
 COLORS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207)]  # RGB
 NOT_PLOTTED = ("step", "lr", "elapsed_s", "epoch", "positives")  # bookkeeping columns of metrics.jsonl
@@ -66,8 +67,6 @@ def line_plot(
     """One panel: ``series`` maps a name to (x, y) arrays; ``styles`` a name to (colour index,
     light), a light line being thin and pale (raw values under their moving average).
     Returns (RGB uint8 image, Axes)."""
-    import cv2
-
     w, h = size
     img = np.full((h, w, 3), 255, np.uint8)
     xs = [np.asarray(x, float) for x, _ in series.values() if len(x)]
@@ -189,10 +188,6 @@ def plot_runs(
 
 def plot_metrics(run_dirs: list[str | Path], out: str | Path, keys: list[str] | None = None, smooth: int = 0) -> Path:
     """``hybrid-train plot``: read each run's metrics.jsonl, write the panels as a PNG (atomically)."""
-    import cv2
-
-    from .io import atomic_path
-
     runs = {}
     for d in run_dirs:
         d = Path(d)

@@ -6,6 +6,7 @@ the fisheye pixel it sees; cv2.remap then samples the fisheye image bilinearly t
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from .cameras import CameraModel
@@ -37,8 +38,6 @@ def perspective_maps(
 
 def remap(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
     """Bilinear inverse warp of ``image`` (H, W) or (H, W, C) uint8 by the tables; 0 where not valid."""
-    import cv2
-
     out = cv2.remap(image, map_x, map_y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     if valid is not None and not valid.all():
         out[~valid] = 0
@@ -63,8 +62,6 @@ def render_perspective(
 
 def upsample(img: np.ndarray, s: float) -> np.ndarray:
     """``img`` resized by ``s`` (bilinear; the same array when s = 1); pixel centres map by ``up_coords``."""
-    import cv2
-
     if s == 1.0:
         return img
     h, w = img.shape[:2]

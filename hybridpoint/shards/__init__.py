@@ -50,7 +50,7 @@ _LAZY = frozenset(
 
 def __getattr__(name: str):
     if name in _LAZY:
-        from . import datasets
+        from . import datasets  # off the start-up path: torch (import hybridpoint.shards stays torch-free)
 
         return getattr(datasets, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

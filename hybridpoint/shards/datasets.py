@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+import torch.distributed as dist
 from torch.utils.data import Dataset
 
 from ..io import InputError
@@ -23,8 +24,6 @@ def dist_rank_world(rank: int | None, world_size: int | None) -> tuple[int, int]
     """``rank``, ``world_size``; each one not given comes from ``torch.distributed`` when initialised, else 0 / 1."""
     if rank is not None and world_size is not None:
         return int(rank), int(world_size)
-    import torch.distributed as dist
-
     if dist.is_available() and dist.is_initialized():
         return (dist.get_rank() if rank is None else int(rank)), (
             dist.get_world_size() if world_size is None else int(world_size)

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .. import __version__
+from ..config import to_dict
+from ..geometry.cameras import camera_from_json
 from ..geometry.homography import PARAM_NAMES  # order of perspective/params (its one home)
 
 FORMAT = "hybridpoint-shard"  # root attribute of every shard file
@@ -77,8 +79,6 @@ class HybridSamples:
     @staticmethod
     def camera(sample: dict):
         """The fisheye ``CameraModel`` of a sample (parsed from ``fisheye/camera``)."""
-        from ..geometry.cameras import camera_from_json
-
         return camera_from_json(sample["fisheye/camera"])
 
 
@@ -191,8 +191,6 @@ PART_GLOB = "index.part-*-of-*.json"
 
 def config_to_json(config: Any) -> str:
     """Canonical JSON (sorted keys, no spaces) of a config dict or dataclass."""
-    from ..config import to_dict
-
     return json.dumps(to_dict(config), sort_keys=True, separators=(",", ":"))
 
 
@@ -221,7 +219,7 @@ def new_index(kind: str, entries: list[dict], config: dict) -> dict:
 
 def h5():
     """The h5py module, imported on first use (importing the package stays cheap)."""
-    import h5py
+    import h5py  # off the start-up path: h5py (importing hybridpoint.shards stays cheap)
 
     return h5py
 

@@ -18,12 +18,14 @@ card's too); a slice removes its own shards' and partial index's.
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from .. import interrupt
 from ..io import InputError, read_json, remove_temps, sha256_file, write_bytes_atomic
@@ -91,7 +93,7 @@ def _init_worker(counter) -> None:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
         os.environ.setdefault(var, "1")
     try:
-        import cv2
+        import cv2  # optional: cv2 (the pool's workers run without it)
 
         cv2.setNumThreads(1)
     except ImportError:  # pragma: no cover - OpenCV is a dependency, but the driver does not need it
@@ -278,8 +280,6 @@ def _generate(
 
 
 def _run_jobs(todo: list, workers: int, start_method: str, entries: dict, total: int, done: int, desc: str) -> None:
-    from tqdm import tqdm
-
     bar = tqdm(total=total, initial=done, desc=desc, unit="sample", disable=None, dynamic_ncols=True)
     # a SIGTERM / SIGINT is taken between samples (here) or while waiting on the pool, never
     # inside the pool's locks
@@ -289,8 +289,6 @@ def _run_jobs(todo: list, workers: int, start_method: str, entries: dict, total:
                 for job in todo:
                     entries[job[2]] = _make_shard_local(job, bar)
                 return
-            import multiprocessing as mp
-
             ctx = mp.get_context(start_method)
             counter = ctx.Value("q", 0)
             seen = 0

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geometry.cameras import camera_from_json
 from ..io import InputError, sha256_file
 from .format import FORMAT, VERSION, Column, ShardKind, h5, kind_spec
 from .reader import read_index
@@ -164,8 +165,6 @@ def _nonempty(f, name: str, col: Column, size: tuple[int, int]) -> list[str]:
 
 def _camera(f, name: str, col: Column, size: tuple[int, int]) -> list[str]:
     """Camera JSON that ``camera_from_json`` parses, at the size of the kind's image."""
-    from ..geometry.cameras import camera_from_json
-
     out = []
     w, h = size
     for j, text in enumerate(f[name].asstr()[()]):
