@@ -6,17 +6,20 @@ The config is ``EvalConfig`` by ``hybridpoint.config.resolve``: its defaults, th
 
 from __future__ import annotations
 
+import dataclasses
+
 import click
 
 from ..clikit import config_option, given_flags, run_cli
-from ..eval.methods import methods_help
+from ..config import resolve
+from ..eval.evaluate import EvalConfig, evaluate_set
+from ..eval.methods import OPENCV_METHODS, configure_torch_threads, methods_help
+from ..io import InputError
 
-EVAL = "hybridpoint.eval.evaluate:EvalConfig"  # the one home of the defaults (imported for --help only)
+EVAL = EvalConfig  # the one home of the defaults
 
 
 def _floats(text: str | None, name: str):
-    from ..io import InputError
-
     if text is None:
         return None
     try:
@@ -171,9 +174,6 @@ def evaluate_cmd(
       hybrid-eval runs/test-* --calibration runs/cal/calibration.json --out runs/test-abl \\
           --methods hybrid-s0=a0.pt,hybrid-s1=a1.pt,persp-s0=b0.pt,persp-s1=b1.pt --compare hybrid,persp
     """
-    from ..eval.methods import OPENCV_METHODS, configure_torch_threads
-    from ..io import InputError
-
     if calibrate or calibration:
         _protocol(
             set_dirs,
@@ -193,9 +193,6 @@ def evaluate_cmd(
     if len(set_dirs) != 1:
         raise InputError("SET: give one set (several sets are pooled only by --calibrate / --calibration)")
     set_dir = set_dirs[0]
-    from ..config import resolve
-    from ..eval.evaluate import EvalConfig, evaluate_set
-
     cfg = resolve(EvalConfig(), config_file, given_flags(methods="methods"))
 
     if any(
@@ -210,11 +207,7 @@ def _protocol(
     set_dirs, out_dir, calibrate, calibration, scales, rect_scales, extra, seed, ours_label, compare, threads, **opts
 ):
     """``--calibrate`` / ``--calibration``: eval/protocol.py, configured by its ProtocolConfig and the flags."""
-    import dataclasses
-
-    from ..eval import protocol
-    from ..eval.methods import configure_torch_threads
-    from ..io import InputError
+    from ..eval import protocol  # off the start-up path: shards, geometry, tqdm (hybrid-eval --help)
 
     if calibrate and calibration:
         raise InputError("--calibrate and --calibration: give one (calibrate on validation, then evaluate on test)")

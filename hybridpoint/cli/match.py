@@ -124,12 +124,12 @@ def match_cmd(
     """
     check_overrides(fisheye_scale, detection_threshold)
     if fisheye_scale is not None:
-        from ..geometry.cameras import load_camera
+        from ..geometry.cameras import load_camera  # off the start-up path: geometry (hybrid-match --help)
 
         check_scaled_size(load_camera(camera_path), fisheye_scale)
-    from ..eval.estimate import EstimateConfig
-    from ..eval.matching import MatchConfig, match_images, parse_K
-    from ..eval.methods import OPENCV_METHODS, configure_torch_threads
+    from ..eval.estimate import EstimateConfig  # off the start-up path: eval (hybrid-match --help)
+    from ..eval.matching import MatchConfig, match_images, parse_K  # off the start-up path: eval (hybrid-match --help)
+    from ..eval.methods import OPENCV_METHODS, configure_torch_threads  # off the start-up path: eval
 
     K = parse_K(perspective_k) if perspective_k else None
     if method.strip() not in OPENCV_METHODS:  # OpenCV methods never import torch (lightglue refuses them)

@@ -50,7 +50,7 @@ class MethodConfig:
 
 def torch_device(name: str):
     """``""`` or ``"auto"``: cuda if available, else cpu; anything else as torch spells it."""
-    import torch
+    import torch  # off the start-up path: torch (hybrid-eval --help imports base)
 
     if name in ("", "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")

@@ -6,6 +6,9 @@ method's identity: checkpoint sha256, OpenCV version, parameters), then scored. 
 rerun, or a rerun with other metric settings (eps, budgets), reuses the cache and
 only recomputes the metrics. Outputs: ``results.json``, ``report.md``,
 ``figures/*.png``; definitions in docs/evaluation.md.
+
+``hybrid-eval --help`` imports this module (``EvalConfig`` holds the defaults it shows), so
+geometry, shards, tqdm and cv2 are imported inside the functions that use them.
 """
 
 from __future__ import annotations
@@ -21,8 +24,10 @@ import numpy as np
 from ..config import to_dict
 from ..io import InputError, atomic_path, remove_temps, write_json_atomic, write_png_atomic, write_text_atomic
 from . import metrics
+from .figures import draw_matches, stack_rows
 from .matching import build_matcher, check_matcher
 from .methods import Features, Method, MethodConfig, build_method, parse_methods
+from .report import render_report
 
 SYNTHETIC_EPS = (3.0, 5.0)  # paper: GTAV-Hybrid and KITTI-360
 REAL_EPS = (5.0, 10.0)  # paper: Evansdale (real rig, larger calibration error)
@@ -48,7 +53,7 @@ class EvalConfig:
 
 def view_mapping(camera, K, H, size):
     """The ground-truth mappings of one view (see metrics.py): (to_perspective, to_fisheye)."""
-    from ..geometry.mapping import fisheye_to_perspective, perspective_to_fisheye
+    from ..geometry.mapping import fisheye_to_perspective, perspective_to_fisheye  # off the start-up path: geometry
 
     def to_perspective(x):
         return fisheye_to_perspective(x, camera, K, H, size)
@@ -72,14 +77,14 @@ def axis_group(K, H, edges) -> str | None:
     """
     if not edges:
         return None
-    from ..geometry.mapping import difficulty_group, view_axis_angle_deg
+    from ..geometry.mapping import difficulty_group, view_axis_angle_deg  # off the start-up path: geometry
 
     return difficulty_group(float(view_axis_angle_deg(K, H)), edges, prefix="view")
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
     if image.ndim == 3:
-        import cv2
+        import cv2  # off the start-up path: cv2 (hybrid-eval --help imports evaluate for its defaults)
 
         return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
     return image
@@ -173,12 +178,10 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
 
     Returns the path of ``results.json``.
     """
-    from tqdm import tqdm
+    from tqdm import tqdm  # off the start-up path: tqdm (hybrid-eval --help imports evaluate)
 
-    from ..geometry.cameras import camera_from_json
-    from ..shards import ShardSet
-    from .figures import draw_matches, stack_rows
-    from .report import render_report
+    from ..geometry.cameras import camera_from_json  # off the start-up path: geometry (hybrid-eval --help)
+    from ..shards import ShardSet  # off the start-up path: shards (hybrid-eval --help imports evaluate)
 
     cfg = cfg or EvalConfig()
     out_dir = Path(out_dir)

@@ -33,7 +33,7 @@ def draw_matches(
         label: caption drawn above the row.
     Returns (LABEL_H + max(H1, H2), W1 + GAP + W2, 3) RGB uint8.
     """
-    import cv2
+    import cv2  # off the start-up path: cv2 (hybrid-eval --help imports figures)
 
     a, b = _rgb(img1), _rgb(img2)
     h = max(a.shape[0], b.shape[0])

@@ -22,14 +22,20 @@ LightGlue's match confidence, and for ``mnn`` / ``ratio`` ``1 - d_nearest / d_se
 
 from __future__ import annotations
 
+import io
 import json
+import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..io import InputError
+from ..io import InputError, atomic_path, read_image, read_json, write_png_atomic
+from .estimate import EstimateConfig, estimate_between_cameras
+from .figures import draw_matches
+from .methods import HybridPointMethod, build_method, parse_methods
 
 
 def _hamming_distances(d1: np.ndarray, d2: np.ndarray, chunk: int = 1024) -> np.ndarray:
@@ -177,7 +183,7 @@ def build_matcher(name: str, method=None, device: str = "", ratio: float = DEFAU
         return NearestNeighbourMatcher()
     if name == "ratio":
         return NearestNeighbourMatcher(ratio)
-    from .lightglue import LightGlueMatcher, lightglue_features
+    from .lightglue import LightGlueMatcher, lightglue_features  # off the start-up path: torch (hybrid-eval --help)
 
     return LightGlueMatcher(lightglue_features(method), device)
 
@@ -200,8 +206,6 @@ class MatchConfig:
 
 def parse_K(text: str) -> np.ndarray:
     """Perspective intrinsics from "fx,fy,cx,cy" or a JSON file (3x3 list, {"K": 3x3}, or a pinhole camera JSON)."""
-    from ..io import InputError, read_json
-
     p = Path(text)
     if p.suffix == ".json" or p.is_file():
         d = read_json(p)
@@ -237,9 +241,6 @@ def apply_overrides(method, spec, fisheye_scale: float | None = None, threshold:
     for it (``--method ours@S`` upsamples its fisheye image). Other methods, and a fisheye scale
     on top of ``METHOD@S`` / ``METHOD@rect``, are refused.
     """
-    from ..io import InputError
-    from .methods import HybridPointMethod
-
     if fisheye_scale is None and threshold is None:
         return method
     given = " and ".join(
@@ -291,11 +292,7 @@ def match_images(
     (method / checkpoint / matcher), ``read`` (camera and images), ``extract``, ``match``,
     ``estimate`` (0 without it), ``figure`` and ``write`` (bench/match.py prints them).
     """
-    from ..geometry.cameras import load_camera
-    from ..io import atomic_path, read_image, write_png_atomic
-    from .estimate import EstimateConfig, estimate_between_cameras
-    from .figures import draw_matches
-    from .methods import build_method, parse_methods
+    from ..geometry.cameras import load_camera  # off the start-up path: geometry.cameras (hybrid-eval --help)
 
     clock = _Stages(timings)
     out_dir = Path(out_dir)
@@ -396,8 +393,6 @@ def hloc_names(fisheye: str | Path, perspective: str | Path) -> tuple[str, str]:
     """The image names of the pair in the hloc files: the file names; where those are equal, the
     paths relative to the folder both lie in (``fe/0001.png``, ``persp/0001.png``); the same file
     twice: ``fisheye/NAME`` and ``perspective/NAME``."""
-    import os
-
     a, b = Path(fisheye), Path(perspective)
     if a.name != b.name:
         return a.name, b.name
@@ -423,9 +418,7 @@ def write_hloc(features_path, matches_path, names, feats, matches, scores, binar
     then written in one piece, so a failed write (a full disk, a size limit) is a plain
     OSError (``atomic_path`` names the file), not an HDF5 error on close.
     """
-    import io
-
-    import h5py
+    import h5py  # off the start-up path: h5py (hybrid-eval --help imports matching)
 
     fbuf, mbuf = io.BytesIO(), io.BytesIO()
     with h5py.File(fbuf, "w") as fd:
@@ -458,8 +451,6 @@ class _Stages:
     """Stage stopwatch: ``lap(name)`` adds the seconds since the previous lap to ``timings[name]``."""
 
     def __init__(self, timings: dict | None):
-        import time
-
         self._now = time.perf_counter
         self.timings = timings
         self.t = self._now()

@@ -40,13 +40,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from ..config import to_dict
+from ..geometry.cameras import camera_from_json
 from ..io import InputError, read_json, remove_temps, write_json_atomic, write_text_atomic
+from ..shards import ShardSet
 from . import metrics
 from .base import Features, MethodConfig
 from .evaluate import FeatureCache, _group_order, _json_safe, axis_group, chunk_images, view_mapping
+from .matching import build_matcher
 from .methods import METHOD_KINDS, HybridPointMethod, MethodSpec, build_method, parse_methods
+from .protocol_report import render_summary
+from .rotation import pair_rotation
 
 ROT_AUC = (0.25, 0.5, 1.0)  # degrees
 REFERENCE = "sift@1"  # the variant whose correct matches set the calibration's floor
@@ -146,8 +152,6 @@ def _pair_rows(
     sample, set_name, f1, views, binary, points, eps, cfg, rotation: bool, camera, matcher=None
 ) -> list[dict]:
     """Per view of one sample and per point (label, threshold, max1, max2): the metrics row."""
-    from .rotation import pair_rotation
-
     out = []
     sid = str(sample["source/id"])
     h, w = sample["perspective/image"].shape[1:3]
@@ -224,12 +228,6 @@ def _chunk_features(c, images, fisheye, cameras, caches, spec_of) -> dict:
 def _run(set_dirs, out_dir: Path, cfg: ProtocolConfig, jobs: list[tuple[str, MethodSpec, list]], built, rotation: bool):
     """Extract (cached) and score every job (row label, variant spec, points) on every set; the rows.
     ``built``: variant label -> its Method."""
-    from tqdm import tqdm
-
-    from ..geometry.cameras import camera_from_json
-    from ..shards import ShardSet
-    from .matching import build_matcher
-
     eps = tuple(float(e) for e in cfg.eps)
     spec_of = {spec.label: spec for _, spec, _ in jobs}
     # every job's matcher, before any extraction (a method LightGlue has no weights for is refused here)
@@ -463,8 +461,6 @@ def evaluate(set_dirs, out_dir: str | Path, calibration: str | Path, cfg: Protoc
     write_json_atomic(out_dir / "results.json", _json_safe({"matcher": cfg.matcher, "pairs": rows}))
     path = out_dir / "summary.json"
     write_json_atomic(path, _json_safe(summary))
-    from .protocol_report import render_summary
-
     report = render_summary(_json_safe(summary))
     write_text_atomic(out_dir / "report.md", report)
     return path

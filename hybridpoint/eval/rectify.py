@@ -23,6 +23,7 @@ import math
 from collections import OrderedDict
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from ..io import InputError
@@ -113,8 +114,6 @@ class View:
 
     def render(self, image: np.ndarray) -> np.ndarray:
         """The view image: bilinear samples of the fisheye image, 0 where not ``valid``."""
-        import cv2
-
         out = cv2.remap(image, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         out[~self.valid] = 0
         return out
@@ -124,8 +123,6 @@ def build_views(camera, layout: str = "cube", scale: float = 1.0) -> list[View]:
     """The views of ``layout`` for ``camera`` (see the module docstring), without those
     whose pixels map less than :data:`MIN_VALID` into the fisheye's valid image (if that
     leaves none, the best-covered view, if it sees anything)."""
-    import cv2
-
     f = scale * axis_resolution(camera)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ERODE_PX + 1, 2 * ERODE_PX + 1))
     views, shares = [], []
