@@ -135,7 +135,7 @@ def set_statistics(set_dir: str | Path, index: dict) -> dict:
     shapes ``keypoints_per_image`` {min, mean, max}; all ``sources`` (distinct
     ``source/id``) and ``groups`` {group: samples} when present.
     """
-    import h5py
+    import h5py  # off the start-up path: h5py (hybrid-datagen --help imports cards)
 
     set_dir = Path(set_dir)
     kind = index["kind"]

@@ -25,6 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -196,8 +197,6 @@ _WORKER: dict = {}  # per worker process: what _init_worker unpacked (worker pro
 
 
 def _init_worker(camera_dict: dict, cfg: CubemapConfig, root: str, out_dir: str) -> None:
-    import cv2
-
     interrupt.worker_signals()  # Ctrl-C is the parent's; SIGTERM ends the worker
     # one process per core already; OpenCV's own threads would only oversubscribe
     cv2.setNumThreads(1)

@@ -72,8 +72,12 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
+from hybridpoint.config import to_dict
+from hybridpoint.geometry.cameras import load_camera
 from hybridpoint.interrupt import Interrupted, check, deferred
 from hybridpoint.io import (
     InputError,
@@ -268,8 +272,6 @@ def read_poses(path: Path) -> dict[int, np.ndarray]:
 
 def load_calibrations(root: Path, cameras: tuple[str, ...]) -> dict:
     """camera -> CameraModel from ``calibration/<cam>.yaml``; InputError if missing or malformed."""
-    from hybridpoint.geometry.cameras import load_camera
-
     out = {}
     for cam in cameras:
         path = root / "calibration" / f"{cam}.yaml"
@@ -349,8 +351,6 @@ def farthest_points(features: np.ndarray, k: int) -> list[int]:
 
 
 def _thumbnail(path: Path) -> np.ndarray:
-    import cv2
-
     img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if img is None:
         raise InputError(f"{path}: cannot decode image")
@@ -577,10 +577,6 @@ def subsample_kitti360(root: str | Path, out: str | Path, cfg: Kitti360Config, p
     InputError (exit 2) for a missing/malformed calibration, pose or timestamp file, an
     OUT inside ROOT or holding another configuration, and when nothing usable remains.
     """
-    from tqdm import tqdm
-
-    from hybridpoint.config import to_dict
-
     cfg = cfg.validate()
     root, out = Path(root).resolve(), Path(out).resolve()
     if out == root or root in out.parents:

@@ -22,13 +22,17 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
+from hybridpoint.config import to_dict
 from hybridpoint.geometry.cameras import CameraModel, camera_from_dict, camera_from_json, load_camera
-from hybridpoint.geometry.homography import HomographyConfig, sample_view_table
+from hybridpoint.geometry.homography import HomographyConfig, sample_view, sample_view_table
 from hybridpoint.geometry.mapping import difficulty_group, view_axis_angle_deg
-from hybridpoint.io import InputError, check_file, image_size, read_image
+from hybridpoint.io import InputError, check_file, image_size, read_image, sha256_file
+from hybridpoint.shards import generate_set
 
+from .cards import write_card
 from .provenance import card_facts
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -160,8 +164,6 @@ def split_entries(
 
 
 def to_gray_or_rgb(img: np.ndarray, color: bool) -> np.ndarray:
-    import cv2
-
     if color:
         return img if img.ndim == 3 else cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
@@ -169,8 +171,6 @@ def to_gray_or_rgb(img: np.ndarray, color: bool) -> np.ndarray:
 
 def resize_area(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Resize to (w, h) with INTER_AREA (anti-aliased downsampling); unchanged if already that size."""
-    import cv2
-
     if (img.shape[1], img.shape[0]) == tuple(size):
         return img
     return cv2.resize(img, tuple(int(s) for s in size), interpolation=cv2.INTER_AREA)
@@ -189,8 +189,6 @@ class HybridSampler:
     config: PerspectivesConfig
 
     def __call__(self, index: int) -> dict:
-        import cv2
-
         cfg = self.config
         entry = self.entries[index]
         path = Path(self.folder) / entry.image
@@ -470,14 +468,10 @@ def check_output(out: str | Path) -> Path:
 
 def _card_writer():
     """The DATACARD.md writer generate_set calls before index.json."""
-    from datagen.cards import write_card
-
     return write_card
 
 
 def _input_facts(path: Path) -> dict:
-    from hybridpoint.io import sha256_file
-
     return {"name": path.name, "sha256": sha256_file(path)}
 
 
@@ -492,8 +486,6 @@ def make_hybrid_set(
     facts: dict | None = None,
 ) -> dict:
     """sample-perspectives: the hybrid set (or one job-array slice of it) of a fisheye folder -> index."""
-    from hybridpoint.shards import generate_set
-
     cfg = cfg.validate()
     input_dir = Path(input_dir)
     camera, entries = read_fisheye_folder(input_dir)
@@ -501,12 +493,8 @@ def make_hybrid_set(
     if not entries:
         raise InputError(f"{input_dir}: the {cfg.split!r} split is empty (test fraction {cfg.test_fraction:g})")
     # a feasibility check before anything is written: one draw for the stored camera
-    from hybridpoint.geometry.homography import sample_view
-
     sample_view(np.random.default_rng([cfg.seed, 0]), camera.resized(*cfg.size), cfg.homography)
     out_dir = check_output(out_dir)
-    from hybridpoint.config import to_dict
-
     manifest = input_dir / "manifest.jsonl"
     config = {
         "generator": "sample-perspectives",
@@ -560,9 +548,6 @@ def make_images_set(
     facts: dict | None = None,
 ) -> dict:
     """pack-images: an images set of the photos under a folder -> index."""
-    from hybridpoint.config import to_dict
-    from hybridpoint.shards import generate_set
-
     input_dir = Path(input_dir)
     files = list_images(input_dir)
     out_dir = check_output(out_dir)
@@ -599,9 +584,6 @@ def make_pairs_set(
     facts: dict | None = None,
 ) -> dict:
     """pack-pairs: a hybrid set with K = 1, H = R_persp_from_fisheye, params NaN -> index."""
-    from hybridpoint.config import to_dict
-    from hybridpoint.shards import generate_set
-
     cfg = cfg.validate()
     pairs_file = Path(pairs_file)
     pairs = read_pairs(pairs_file)

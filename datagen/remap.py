@@ -22,6 +22,7 @@ import math
 import threading
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from hybridpoint.geometry.cameras import CameraModel
@@ -192,8 +193,6 @@ def _cube_chunk(ws: _Workspace, tr: _TableRays, a: int, b: int, cols, offsets, h
     changes no bit (correctly rounded division is odd in each operand): u = x / z,
     z / -x, x / s; v = y / s, y / s, z / -y (z, x, y major).
     """
-    import cv2
-
     n = b - a
     x, y, z = xyz = _rotate_into(ws, tr.rays, a, b, cols)
     ax, ay, az = tmp = ws.tmp[:, :n]
@@ -246,8 +245,6 @@ def _cube_chunk(ws: _Workspace, tr: _TableRays, a: int, b: int, cols, offsets, h
 
 def _maps(mx: np.ndarray, my: np.ndarray, valid: np.ndarray, shape, fixed_point: bool) -> RemapTable:
     """The table of finished float maps (outside already ``_OUTSIDE``)."""
-    import cv2
-
     mx, my = mx.reshape(shape), my.reshape(shape)
     if fixed_point:
         # The same 1/32-texel fixed point that cv2.remap computes internally from float
@@ -326,8 +323,6 @@ def remap_table(camera: CameraModel, R_cube_from_cam, env: Environment, fixed_po
 
 def render(atlas: np.ndarray, table: RemapTable) -> np.ndarray:
     """One bilinear ``cv2.remap`` of an atlas through a table; outside the valid region: 0."""
-    import cv2
-
     return cv2.remap(atlas, table.map1, table.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 

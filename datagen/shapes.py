@@ -41,7 +41,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from hybridpoint.config import to_dict
 from hybridpoint.io import InputError
+from hybridpoint.shards import generate_set
+
+from .cards import write_card
+from .perspectives import check_output
 
 PRIMITIVES = (
     "lines",
@@ -618,12 +623,6 @@ def make_shapes_set(
     facts: dict | None = None,
 ) -> dict:
     """synthetic-shapes: the ``shapes`` shard set of ``count`` samples (or one job-array slice) -> index."""
-    from hybridpoint.config import to_dict
-    from hybridpoint.shards import generate_set
-
-    from .cards import write_card
-    from .perspectives import check_output
-
     cfg = cfg.validate()
     out_dir = check_output(out_dir)
     config = {"generator": "synthetic-shapes", "shapes": to_dict(cfg)}

@@ -15,11 +15,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from hybridpoint.geometry.cameras import camera_from_json
 from hybridpoint.geometry.mapping import perspective_to_fisheye
 from hybridpoint.io import InputError, write_png_atomic
+from hybridpoint.shards import ShardSet
 
 # distinct RGB colours for the views (matplotlib's tab10)
 PALETTE = [
@@ -42,8 +44,6 @@ def _rgb(img: np.ndarray) -> np.ndarray:
 
 
 def _resize(img: np.ndarray, w: int, h: int) -> np.ndarray:
-    import cv2
-
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if w < img.shape[1] else cv2.INTER_LINEAR)
 
 
@@ -65,8 +65,6 @@ def view_outline(camera, K, H, size, step: int = 4) -> np.ndarray:
 
 def hybrid_row(sample: dict, n_matches: int = 3, seed: int = 0) -> np.ndarray:
     """One contact-sheet row (RGB uint8) of a hybrid sample (keys as ShardSet.sample)."""
-    import cv2
-
     fe = _rgb(sample["fisheye/image"])
     cam = camera_from_json(sample["fisheye/camera"])
     views, Ks, Hs = sample["perspective/image"], sample["perspective/K"], sample["perspective/H"]
@@ -109,8 +107,6 @@ def hybrid_row(sample: dict, n_matches: int = 3, seed: int = 0) -> np.ndarray:
 
 def keypoints_tile(image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
     """An RGB copy of ``image`` with keypoints (n, 2) (x, y) drawn as red circles."""
-    import cv2
-
     out = _rgb(image)
     for x, y in np.asarray(keypoints, dtype=np.float64).reshape(-1, 2):
         if np.isfinite(x) and np.isfinite(y):
@@ -167,8 +163,6 @@ def contact_sheet(shards, n: int | None = None, seed: int = 0) -> np.ndarray:
 
 def inspect_set(set_dir: str | Path, out: str | Path, n: int | None = None, seed: int = 0) -> Path:
     """Write the contact sheet of a set as a PNG (atomically); returns its path."""
-    from hybridpoint.shards import ShardSet
-
     shards = ShardSet(set_dir, digests="size")
     if len(shards) == 0:
         raise InputError(f"{set_dir}: the set is empty")

@@ -12,6 +12,7 @@ from datagen.cubemap import LAYOUTS, CubemapConfig
 from datagen.cubemap import cubemap2fisheye as run
 from hybridpoint.clikit import config_option, given_flags, parse_size, show_value
 from hybridpoint.config import resolve
+from hybridpoint.geometry import cameras
 from hybridpoint.io import InputError
 
 
@@ -40,8 +41,6 @@ def _orientation(text: str) -> tuple[float, float, float]:
 
 def build_camera(camera_file, model: str, size: str, fov: float, params: tuple[str, ...]):
     """The output camera: a camera file as is, or ``fisheye_like(model, size, fov, **params)``."""
-    from hybridpoint.geometry import cameras
-
     if camera_file is not None:
         return cameras.load_camera(camera_file)
     try:

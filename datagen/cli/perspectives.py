@@ -19,6 +19,7 @@ from datagen.perspectives import (
 )
 from hybridpoint.clikit import config_option, format_size, given_flags, parse_size
 from hybridpoint.config import resolve
+from hybridpoint.geometry.homography import homography_preset
 
 from .common import command_line, report, set_options
 
@@ -103,8 +104,6 @@ def sample_perspectives(input_dir, out, preset, config_file, samples_per_shard, 
       hybrid-datagen sample-perspectives runs/fe runs/h --shard-index $SLURM_ARRAY_TASK_ID --num-shards 16
       hybrid-datagen merge-index runs/h
     """
-    from hybridpoint.geometry.homography import homography_preset
-
     base = PerspectivesConfig(homography=homography_preset(preset))
     cfg = resolve(base, config_file, given_flags())
     index = make_hybrid_set(

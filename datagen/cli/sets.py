@@ -6,7 +6,9 @@ from pathlib import Path
 
 import click
 
+from datagen.cards import write_card
 from hybridpoint.io import InputError
+from hybridpoint.shards import merge_index, read_index, verify_set
 
 
 @click.command("merge-index")
@@ -27,9 +29,6 @@ def merge_index_cmd(set_dir: Path, no_check_digests: bool):
           --wrap 'hybrid-datagen sample-perspectives fe out --k 5 --shard-index $SLURM_ARRAY_TASK_ID --num-shards 8'
       hybrid-datagen merge-index out
     """
-    from datagen.cards import write_card
-    from hybridpoint.shards import merge_index
-
     index = merge_index(set_dir, card_writer=write_card, check_digests=not no_check_digests)
     click.echo(f"{set_dir / 'index.json'}: {index['count']} {index['kind']} samples in {len(index['shards'])} shards")
     return 0
@@ -49,8 +48,6 @@ def verify_cmd(set_dir: Path, quick: bool):
     Example:
       hybrid-datagen verify runs/hybrid && echo ok
     """
-    from hybridpoint.shards import read_index, verify_set
-
     if not set_dir.is_dir():
         raise InputError(f"{set_dir}: not a folder")
     problems = verify_set(set_dir, quick=quick)

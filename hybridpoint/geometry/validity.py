@@ -18,7 +18,7 @@ from .mapping import _homogeneous, _inverse_KH, perspective_to_fisheye
 @functools.lru_cache(maxsize=16)
 def support_mask(camera: CameraModel, margin_px: float = 1.0) -> np.ndarray:
     """(H, W) bool: fisheye pixels usable as bilinear taps, the valid mask eroded by margin_px."""
-    import cv2  # off the start-up path: cv2 (shards and the hybrid-datagen CLIs import validity)
+    import cv2  # off the start-up path: cv2 (shards' pool workers limit their threads first)
 
     mask = camera.valid_mask()
     r = int(math.ceil(margin_px))
@@ -62,7 +62,7 @@ def _rounded_cell_mask(camera: CameraModel, margin_px: float) -> np.ndarray:
 
 def table_valid(x1: np.ndarray, rounded_cells: np.ndarray) -> bool:
     """True if every entry of the table x1 (h, w, 2) float32 has its cell in ``_rounded_cell_mask``."""
-    import cv2  # off the start-up path: cv2 (shards and the hybrid-datagen CLIs import validity)
+    import cv2  # off the start-up path: cv2 (shards' pool workers limit their threads first)
 
     seen = cv2.remap(
         rounded_cells, x1, None, interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0
@@ -185,7 +185,7 @@ def _interleave_phases(g: np.ndarray, step: int, n: int, axis: int) -> np.ndarra
     ``p, p + step, ...``); along x the phase's columns are copied in as whole (x, y)
     pairs. Neither changes a bit of the result: the same filter calls, bit copies.
     """
-    import cv2  # off the start-up path: cv2 (shards and the hybrid-datagen CLIs import validity)
+    import cv2  # off the start-up path: cv2 (shards' pool workers limit their threads first)
 
     q = -(-n // step)
     kernels = _phase_kernels(step)

@@ -219,7 +219,7 @@ def new_index(kind: str, entries: list[dict], config: dict) -> dict:
 
 def h5():
     """The h5py module, imported on first use (importing the package stays cheap)."""
-    import h5py  # off the start-up path: h5py (importing hybridpoint.shards stays cheap)
+    import h5py  # off the start-up path: h5py (hybrid-datagen --help imports shards)
 
     return h5py
 

@@ -93,7 +93,7 @@ def _init_worker(counter) -> None:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
         os.environ.setdefault(var, "1")
     try:
-        import cv2  # optional: cv2 (the pool's workers run without it)
+        import cv2  # optional: cv2 (after the thread variables above)
 
         cv2.setNumThreads(1)
     except ImportError:  # pragma: no cover - OpenCV is a dependency, but the driver does not need it
