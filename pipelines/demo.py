@@ -152,7 +152,7 @@ def run_demo(out: Path, cubemaps: Path, train_locs: str, test_locs: str, steps: 
     ev = st.evaluate(sets["test"], out / "eval", methods, "--figures", q["figures"], log=log)
 
     # 4: a short fine-tuning run from the shipped weights, and its loss curve
-    from hybridpoint.models.inference import shipped_checkpoint
+    from hybridpoint.models.inference import shipped_checkpoint  # off the start-up path: torch
 
     ft = st.train(
         out / "finetune",

@@ -75,7 +75,10 @@ import cv2
 import numpy as np
 
 from datagen.faces import FACE_AXES, FACES  # (forward, right, down) of each canonical face
+from hybridpoint.interrupt import Interrupted, handling
 from hybridpoint.io import write_text_atomic  # a temporary name, renamed when complete
+
+from .steps import pipeline_command
 
 #: Canonical face <- three.js / OpenGL file (see the module docstring), no flips.
 GL_TO_CANONICAL = {"F": "posz", "R": "posx", "B": "negz", "L": "negx", "U": "posy", "D": "negy"}
@@ -834,10 +837,6 @@ def cli() -> None:
     (``hybridpoint.interrupt``): the package being fetched is dropped (its subprocess is
     killed, the temporary folder removed), finished scenes stay, one line says how to
     resume (the same command: finished scenes are skipped), exit 143 / 130."""
-    from hybridpoint.interrupt import Interrupted, handling
-
-    from .steps import pipeline_command
-
     try:
         with handling():
             rc = main()

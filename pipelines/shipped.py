@@ -56,6 +56,7 @@ complete, so an interrupted run resumes.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import sys
@@ -64,7 +65,11 @@ from pathlib import Path
 
 import click
 
+from hybridpoint.eval.base import ALIKED_FLOOR
+from hybridpoint.io import write_json_atomic, write_text_atomic
+
 from . import steps
+from .shipped_report import render, trim
 
 REPO = Path(__file__).resolve().parents[1]
 CUBES = REPO / "data" / "cubemaps"
@@ -270,7 +275,7 @@ def checkpoint_rule(ckpt: Path) -> str | None:
     """``@S:T``, a checkpoint's own inference rule (its fisheye scale, detection threshold), for
     ``--extra``; None when the file already holds a calibrated score threshold (``min_score``):
     then its calibrated point is its rule."""
-    from hybridpoint.models import read_checkpoint
+    from hybridpoint.models import read_checkpoint  # off the start-up path: torch
 
     inf = read_checkpoint(ckpt).get("inference") or {}
     if inf.get("min_score", 0.0) > 0:
@@ -306,12 +311,9 @@ def install_model(ckpt: Path | None, calibration: Path, label: str, dest: Path =
     ``label`` as its inference rule: the fisheye scale, the detection threshold at the
     calibration's floor and the calibrated score threshold as ``min_score``, which gives
     exactly the keypoints that the calibration and the test scored (eval/protocol.py)."""
-    import dataclasses
-
-    from hybridpoint.eval.base import ALIKED_FLOOR
-    from hybridpoint.models import read_checkpoint
-    from hybridpoint.models.checkpoint import save_checkpoint
-    from hybridpoint.models.hybrid_aliked import HybridAliked
+    from hybridpoint.models import read_checkpoint  # off the start-up path: torch
+    from hybridpoint.models.checkpoint import save_checkpoint  # off the start-up path: torch
+    from hybridpoint.models.hybrid_aliked import HybridAliked  # off the start-up path: torch
 
     cal = json.loads(calibration.read_text())
     chosen = cal["methods"][label]
@@ -490,8 +492,6 @@ def main(out, panoramas, test_panoramas, checkpoints, seeds, no_ablation, write_
     source = None if ship == "start" else models[ship]
     if install:
         print(f"installed {install_model(source, cal, ship)} ({ship})")
-    from .shipped_report import render, trim
-
     result = trim(json.loads(summary.read_text()))
     same = source is not None and SHIPPED.is_file() and SHIPPED.read_bytes() == source.read_bytes()
     if install or same:  # the summary names the shipped file only when it is what was chosen
@@ -530,8 +530,6 @@ def main(out, panoramas, test_panoramas, checkpoints, seeds, no_ablation, write_
     page = render(result, minutes=(time.perf_counter() - t0) / 60)
     (out / "results.md").write_text(page)
     if write_docs:
-        from hybridpoint.io import write_json_atomic, write_text_atomic
-
         write_json_atomic(REPO / "docs" / "results.json", result)
         write_text_atomic(
             REPO / "docs" / "results.md", render(json.loads((REPO / "docs" / "results.json").read_text()))

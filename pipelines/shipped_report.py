@@ -11,10 +11,12 @@ committed summary's, and that the summary names the shipped weights' sha256.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 from hybridpoint.eval.protocol_report import comparison_table, render_summary
+from hybridpoint.io import write_text_atomic
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS_JSON = REPO / "docs" / "results.json"
@@ -86,10 +88,6 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=DOCS_MD, help="page to write [docs/results.md]")
     ap.add_argument("--check", action="store_true", help="only check that --out is the page of the summary")
     a = ap.parse_args(argv)
-    import json
-
-    from hybridpoint.io import write_text_atomic
-
     try:
         summary = json.loads(a.summary.read_text())
     except (OSError, ValueError) as e:

@@ -25,6 +25,9 @@ import sys
 import time
 from pathlib import Path
 
+from hybridpoint.clikit import run_cli
+from hybridpoint.interrupt import Interrupted, stop
+
 ENTRY = {
     "hybrid-datagen": [sys.executable, "-m", "datagen.cli"],
     "hybrid-train": [sys.executable, "-m", "hybridpoint.cli.train"],
@@ -50,8 +53,6 @@ def torchrun(nproc: int) -> list[str]:
 def cli(command) -> None:
     """Run a pipeline's click command: errors and stops as every command of the project
     reports them (see the module docstring)."""
-    from hybridpoint.clikit import run_cli
-
     run_cli(command, "pipeline", resume=pipeline_command())
 
 
@@ -65,8 +66,6 @@ def pipeline_command() -> str:
 def run(tool: str, *args, log: Path | None = None, argv: list[str] | None = None) -> None:
     """Run ``tool args...`` (``argv`` replaces the tool's entry point); a failure stops the
     pipeline with the tool's exit code, a stop (SIGTERM / SIGINT) stops it cleanly."""
-    from hybridpoint.interrupt import Interrupted, stop
-
     args = [str(a) for a in args]
     print(f"\n$ {tool} {shlex.join(args)}", flush=True)
     t0 = time.perf_counter()
