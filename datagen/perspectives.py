@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hybridpoint.config import to_dict
+from hybridpoint.config import to_dict, validate
 from hybridpoint.geometry.cameras import CameraModel, camera_from_dict, camera_from_json, load_camera
 from hybridpoint.geometry.homography import HomographyConfig, sample_view, sample_view_table
 from hybridpoint.geometry.mapping import difficulty_group, view_axis_angle_deg
@@ -486,7 +486,7 @@ def make_hybrid_set(
     facts: dict | None = None,
 ) -> dict:
     """sample-perspectives: the hybrid set (or one job-array slice of it) of a fisheye folder -> index."""
-    cfg = cfg.validate()
+    cfg = validate(cfg)  # its own checks and its homography's
     input_dir = Path(input_dir)
     camera, entries = read_fisheye_folder(input_dir)
     entries = split_entries(entries, cfg.seed, cfg.test_fraction, cfg.split, cfg.max_images)

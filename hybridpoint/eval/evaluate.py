@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import to_dict
+from ..config import to_dict, validate
 from ..io import InputError, atomic_path, remove_temps, write_json_atomic, write_png_atomic, write_text_atomic
 from . import metrics
 from .figures import draw_matches, stack_rows
@@ -49,6 +49,17 @@ class EvalConfig:
     limit: int = 0  # evaluate only the first N samples (0 = all)
     matcher: str = "mnn"  # mnn (mutual nearest neighbours, the paper's), ratio (Lowe 0.8 + mutual) or lightglue
     method: MethodConfig = field(default_factory=MethodConfig)
+
+    def validate(self) -> EvalConfig:
+        """InputError naming the key of the first value out of range; else self."""
+        eps = tuple(float(e) for e in self.eps)
+        if any(e <= 0 for e in eps):
+            raise InputError(f"eps: values must be positive, got {eps}")
+        for name in ("max_fisheye", "max_perspective", "chunk"):
+            if getattr(self, name) < 1:
+                raise InputError(f"{name}: must be at least 1, got {getattr(self, name)}")
+        check_matcher(self.matcher)
+        return self
 
 
 def view_mapping(camera, K, H, size):
@@ -183,7 +194,7 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
     from ..geometry.cameras import camera_from_json  # off the start-up path: geometry (hybrid-eval --help)
     from ..shards import ShardSet  # off the start-up path: shards (hybrid-eval --help imports evaluate)
 
-    cfg = cfg or EvalConfig()
+    cfg = validate(cfg or EvalConfig())
     out_dir = Path(out_dir)
     specs = parse_methods(cfg.methods, cfg.checkpoint or None)
     ss = ShardSet(set_dir, kind="hybrid", max_open=1)  # read in order: one open shard bounds the memory
@@ -193,12 +204,6 @@ def evaluate_set(set_dir: str | Path, out_dir: str | Path, cfg: EvalConfig | Non
     first = ss.sample(0)
     real = is_real_set(first["perspective/params"])
     eps = tuple(float(e) for e in cfg.eps) or (REAL_EPS if real else SYNTHETIC_EPS)
-    if any(e <= 0 for e in eps):
-        raise InputError(f"eps: values must be positive, got {eps}")
-    for name in ("max_fisheye", "max_perspective", "chunk"):
-        if getattr(cfg, name) < 1:
-            raise InputError(f"{name}: must be at least 1, got {getattr(cfg, name)}")
-    check_matcher(cfg.matcher)
     methods = [build_method(s, cfg.method) for s in specs]
     matchers = {m.name: build_matcher(cfg.matcher, m, cfg.method.device) for m in methods}  # refusals before any work
     set_digest = hashlib.sha256((Path(set_dir) / "index.json").read_bytes()).hexdigest()

@@ -42,14 +42,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..config import to_dict
+from ..config import to_dict, validate
 from ..geometry.cameras import camera_from_json
 from ..io import InputError, read_json, remove_temps, write_json_atomic, write_text_atomic
 from ..shards import ShardSet
 from . import metrics
 from .base import Features, MethodConfig
 from .evaluate import FeatureCache, _group_order, _json_safe, axis_group, chunk_images, view_mapping
-from .matching import build_matcher
+from .matching import build_matcher, check_matcher
 from .methods import METHOD_KINDS, HybridPointMethod, MethodSpec, build_method, parse_methods
 from .protocol_report import render_summary
 from .rotation import pair_rotation
@@ -84,6 +84,21 @@ class ProtocolConfig:
     # pairs; the calibration's SIFT reference is matched with mnn under lightglue, which has no SIFT weights)
     matcher: str = "mnn"
     method: MethodConfig = field(default_factory=lambda: MethodConfig(detect_floor=True))
+
+    def validate(self) -> ProtocolConfig:
+        """InputError naming the option of the first bad value; else self."""
+        if self.compare:
+            compare_names(self.compare)
+        check_matcher(self.matcher)
+        return self
+
+
+def compare_names(compare: str) -> list[str]:
+    """The two arms of ``--compare A,B``; InputError for anything else."""
+    names = [n.strip() for n in compare.split(",") if n.strip()]
+    if len(names) != 2:
+        raise InputError(f"--compare: expected two methods or seed groups 'A,B', got {compare!r}")
+    return names
 
 
 def _has_fisheye_rule(method) -> bool:
@@ -286,7 +301,7 @@ def reference_matcher(matcher: str) -> str:
 
 def calibrate(set_dirs, out_dir: str | Path, cfg: ProtocolConfig | None = None) -> Path:
     """Choose every method's (scale, threshold) on ``set_dirs`` (validation); write ``calibration.json``."""
-    cfg = cfg or ProtocolConfig()
+    cfg = validate(cfg or ProtocolConfig())
     out_dir = Path(out_dir)
     remove_temps(out_dir)
     m1, m2 = cfg.budget
@@ -384,7 +399,7 @@ def spec_text(spec: MethodSpec) -> str:
 def evaluate(set_dirs, out_dir: str | Path, calibration: str | Path, cfg: ProtocolConfig | None = None) -> Path:
     """Every method of ``cfg.methods`` at its point from ``calibration`` (and at fixed counts) on
     ``set_dirs`` (test); writes results.json, summary.json and report.md; returns summary.json."""
-    cfg = cfg or ProtocolConfig()
+    cfg = validate(cfg or ProtocolConfig())
     out_dir = Path(out_dir)
     remove_temps(out_dir)
     cal = read_json(calibration)
@@ -584,9 +599,7 @@ def compare_arms(cal: dict, cfg: ProtocolConfig) -> dict:
     """``cfg.compare`` "A,B": per pair, each arm's value averaged over its seeds; the difference
     A - B with 95% bootstrap intervals over locations and fisheye images, over every pair and
     per view-angle group (the pairs of a group are resampled by the same units)."""
-    names = [n.strip() for n in cfg.compare.split(",") if n.strip()]
-    if len(names) != 2:
-        raise InputError(f"--compare: expected two methods or seed groups 'A,B', got {cfg.compare!r}")
+    names = compare_names(cfg.compare)
     arms = {}
     for n in names:
         ms = arm_members(cal, n)

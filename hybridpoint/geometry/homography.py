@@ -78,7 +78,8 @@ class HomographyConfig:
     table_step: int = 4  # remap table: exact projection every 4 px, Catmull-Rom between (~3e-3 px; 1 = every pixel)
     group_edges_deg: tuple[float, ...] = (30.0, 60.0)  # difficulty groups by the view axis' angle off the fisheye axis
 
-    def __post_init__(self):
+    def validate(self) -> HomographyConfig:
+        """InputError naming the first value out of range; else self."""
         for name in (
             "rotation_deg",
             "scale_x",
@@ -107,6 +108,7 @@ class HomographyConfig:
             raise InputError(f"homography config: table_step must be 1, 2, 4 or 8, got {self.table_step}")
         if list(self.group_edges_deg) != sorted(self.group_edges_deg):
             raise InputError("homography config: group_edges_deg must be increasing")
+        return self
 
     def ranges(self) -> np.ndarray:
         """(9, 2) lo/hi of the parameters in PARAM_NAMES order (a in radians)."""

@@ -176,7 +176,7 @@ def test_impossible_ranges_raise_input_error():
     with pytest.raises(InputError, match="20 tries"):
         hg.sample_view(np.random.default_rng(0), narrow, cfg)
     with pytest.raises(InputError):
-        hg.HomographyConfig(scale_x=(1.0, 0.5))
+        hg.HomographyConfig(scale_x=(1.0, 0.5)).validate()
     with pytest.raises(InputError):
         hg.homography_preset("nope")
 
