@@ -5,6 +5,7 @@ hide behind a lazy import), the cube-map code imports downward from its leaf
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -181,3 +182,101 @@ def test_training_and_evaluation_do_not_import_each_other():
     for m in (m for m in g if m.startswith("hybridpoint.eval")):
         bad = sorted(d for d in _reach(g, m) if d in TRAINING)
         assert not bad, f"{m} imports {bad}"
+
+
+# -- imports inside functions (issue 20) --------------------------------------------------------------
+
+# Where an import may stay inside a function, as its trailing comment says: an optional dependency
+# (``# optional: kornia``), a heavy import kept off a command's start-up path (``# off the start-up
+# path: torch (hybrid-eval --help)``), or an import cycle a top-level import would make (``# cycle:
+# a <-> b``; the graph above is acyclic with lazy imports counted, so this names a package's
+# __init__ order).
+REASON = re.compile(r"#.*\b(optional|off the start-up path|cycle): \S")
+# the files checked so far (issue 20 went through these); the rest of the library follows when its
+# modules are next touched: add them here
+REASONED = (
+    "hybridpoint/eval/*.py",
+    "hybridpoint/cli/evaluate.py",
+    "hybridpoint/cli/match.py",
+    "hybridpoint/io.py",
+    "hybridpoint/plots.py",
+    "hybridpoint/shards/*.py",
+    "hybridpoint/geometry/*.py",
+    "hybridpoint/config.py",
+    "hybridpoint/interrupt.py",
+    "datagen/**/*.py",
+    "pipelines/*.py",
+)
+
+
+def function_imports(source: str) -> list[ast.stmt]:
+    """The import statements inside a def (at any depth) of a module's source."""
+    out = []
+
+    def visit(node, in_def: bool):
+        for child in ast.iter_child_nodes(node):
+            if in_def and isinstance(child, (ast.Import, ast.ImportFrom)):
+                out.append(child)
+            visit(child, in_def or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)))
+
+    visit(ast.parse(source), False)
+    return out
+
+
+def unreasoned(source: str) -> list[str]:
+    """The function-level imports of ``source`` whose lines carry no reason comment."""
+    lines = source.splitlines()
+    return [
+        lines[n.lineno - 1].strip()
+        for n in function_imports(source)
+        if not any(REASON.search(lines[i - 1]) for i in range(n.lineno, n.end_lineno + 1))
+    ]
+
+
+def imported_modules(nodes) -> set[str]:
+    """The modules that import statements name (``from .io import x``: ``.io``)."""
+    out = set()
+    for n in nodes:
+        if isinstance(n, ast.Import):
+            out |= {a.name for a in n.names}
+        else:
+            out.add("." * n.level + (n.module or ""))
+    return out
+
+
+def test_unreasoned_finds_a_planted_import():
+    src = (
+        "import os\n\n\ndef f():\n    import json\n    import cv2  # off the start-up path: cv2\n"
+        "    from a import (  # optional: a\n        b,\n    )\n\n\nclass C:\n    def g(self):\n"
+        "        import torch  # a comment without a reason\n"
+    )
+    assert unreasoned(src) == ["import json", "import torch  # a comment without a reason"]
+
+
+def reasoned_files() -> list[Path]:
+    files = []
+    for pattern in REASONED:
+        found = sorted(REPO.glob(pattern))
+        assert found, pattern
+        files += found
+    return files
+
+
+def test_imports_inside_functions_say_why():
+    """Every import inside a function of the files in REASONED carries its reason (see REASON) on its
+    line(s). The rest of the library follows when its modules are next touched (add them to REASONED)."""
+    bad = {}
+    for path in reasoned_files():
+        if missing := unreasoned(path.read_text(encoding="utf-8")):
+            bad[str(path.relative_to(REPO))] = missing
+    assert not bad, bad
+
+
+def test_no_file_imports_a_module_both_at_the_top_and_in_a_function():
+    bad = {}
+    for path in reasoned_files():
+        source = path.read_text(encoding="utf-8")
+        top = [n for n in ast.parse(source).body if isinstance(n, (ast.Import, ast.ImportFrom))]
+        if twice := imported_modules(top) & imported_modules(function_imports(source)):
+            bad[str(path.relative_to(REPO))] = sorted(twice)
+    assert not bad, bad
