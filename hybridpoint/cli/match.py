@@ -5,10 +5,10 @@ from __future__ import annotations
 import click
 
 from ..clikit import run_cli
+from ..config import validate
 from ..io import InputError
 
-# the limits of --fisheye-scale and --detection-threshold (checked before any model is loaded)
-MAX_FISHEYE_SCALE = 8.0
+# --fisheye-scale's smallest image (checked, with MatchConfig's ranges, before any model is loaded)
 MIN_SCALED_SIDE = 32  # px a side of the fisheye image at --fisheye-scale: ALIKED's coarsest level is 1/32
 
 
@@ -122,18 +122,10 @@ def match_cmd(
       hybrid-match fe.png persp.png --camera camera.json --fisheye-scale 1.5 --detection-threshold 0.1 --out runs/match
       hybrid-match fe.png persp.png --camera camera.json --matcher lightglue --out runs/match
     """
-    check_overrides(fisheye_scale, detection_threshold)
-    if fisheye_scale is not None:
-        from ..geometry.cameras import load_camera  # off the start-up path: geometry (hybrid-match --help)
-
-        check_scaled_size(load_camera(camera_path), fisheye_scale)
     from ..eval.estimate import EstimateConfig  # off the start-up path: eval (hybrid-match --help)
     from ..eval.matching import MatchConfig, match_images, parse_K  # off the start-up path: eval (hybrid-match --help)
     from ..eval.methods import OPENCV_METHODS, configure_torch_threads  # off the start-up path: eval
 
-    K = parse_K(perspective_k) if perspective_k else None
-    if method.strip() not in OPENCV_METHODS:  # OpenCV methods never import torch (lightglue refuses them)
-        configure_torch_threads(threads)
     cfg = MatchConfig(
         method=method,
         checkpoint=checkpoint or "",
@@ -145,6 +137,14 @@ def match_cmd(
         detection_threshold=detection_threshold,
         matcher=matcher,
     )
+    validate(cfg)  # the ranges of --fisheye-scale and --detection-threshold, before any model is loaded
+    if fisheye_scale is not None:
+        from ..geometry.cameras import load_camera  # off the start-up path: geometry (hybrid-match --help)
+
+        check_scaled_size(load_camera(camera_path), fisheye_scale)
+    K = parse_K(perspective_k) if perspective_k else None
+    if method.strip() not in OPENCV_METHODS:  # OpenCV methods never import torch (lightglue refuses them)
+        configure_torch_threads(threads)
     res = match_images(fisheye, perspective, camera_path, out_dir, cfg, K)
     click.echo(
         f"{res['num_matches']} matches ({res['keypoints'][0]} fisheye / {res['keypoints'][1]} perspective keypoints)"
@@ -156,14 +156,6 @@ def match_cmd(
         click.echo(
             f"{e['model']}: {e['inliers']}/{e['matches']} inliers (inlier ratio {ratio}), mean inlier error {err} px"
         )
-
-
-def check_overrides(fisheye_scale: float | None, threshold: float | None) -> None:
-    """InputError (one line, exit 2) for a --fisheye-scale outside (0, 8] or a --detection-threshold outside [0, 1)."""
-    if fisheye_scale is not None and not 0 < fisheye_scale <= MAX_FISHEYE_SCALE:
-        raise InputError(f"--fisheye-scale: expected 0 < S <= {MAX_FISHEYE_SCALE:g}, got {fisheye_scale:g}")
-    if threshold is not None and not 0 <= threshold < 1:
-        raise InputError(f"--detection-threshold: expected 0 <= T < 1, got {threshold:g}")
 
 
 def check_scaled_size(camera, fisheye_scale: float) -> None:

@@ -28,6 +28,12 @@ class EstimateConfig:
     refinements: int = 2  # refit on the inliers this many times
     seed: int = 0  # RANSAC sampling seed
 
+    def validate(self) -> EstimateConfig:
+        """InputError for a model this does not fit; else self."""
+        if self.model not in MIN_SAMPLES:
+            raise InputError(f"estimate: unknown model {self.model!r} (known: {', '.join(MIN_SAMPLES)})")
+        return self
+
 
 @dataclass
 class EstimateResult:
@@ -166,9 +172,7 @@ def estimate_from_rays(
     would stop (at most ``cfg.max_iterations``); a model replaces the best only if it
     has more inliers, or as many with a lower mean inlier error.
     """
-    cfg = cfg or EstimateConfig()
-    if cfg.model not in MIN_SAMPLES:
-        raise InputError(f"estimate: unknown model {cfg.model!r} (known: {', '.join(MIN_SAMPLES)})")
+    cfg = (cfg or EstimateConfig()).validate()
     r1 = np.asarray(r1, dtype=np.float64).reshape(-1, 3)
     x2 = np.asarray(x2, dtype=np.float64).reshape(-1, 2)
     K = np.asarray(K, dtype=np.float64)

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from ..config import validate
 from ..io import InputError, atomic_path, read_image, read_json, write_png_atomic
 from .estimate import EstimateConfig, estimate_between_cameras
 from .figures import draw_matches
@@ -190,6 +191,8 @@ def build_matcher(name: str, method=None, device: str = "", ratio: float = DEFAU
 
 # -- hybrid-match: one user pair --------------------------------------------------------------
 
+MAX_FISHEYE_SCALE = 8.0  # the limit of --fisheye-scale (MatchConfig.fisheye_scale)
+
 
 @dataclass
 class MatchConfig:
@@ -202,6 +205,16 @@ class MatchConfig:
     fisheye_scale: float | None = None  # override of the checkpoint's fisheye upsampling (aliked family)
     detection_threshold: float | None = None  # override of the checkpoint's detection threshold
     matcher: str = "mnn"  # mnn (mutual nearest neighbours), ratio (Lowe 0.8 + mutual) or lightglue (MATCHERS)
+
+    def validate(self) -> MatchConfig:
+        """InputError naming the option of the first value out of range; else self."""
+        s, t = self.fisheye_scale, self.detection_threshold
+        if s is not None and not 0 < s <= MAX_FISHEYE_SCALE:
+            raise InputError(f"--fisheye-scale: expected 0 < S <= {MAX_FISHEYE_SCALE:g}, got {s:g}")
+        if t is not None and not 0 <= t < 1:
+            raise InputError(f"--detection-threshold: expected 0 <= T < 1, got {t:g}")
+        check_matcher(self.matcher)
+        return self
 
 
 def parse_K(text: str) -> np.ndarray:
@@ -296,7 +309,7 @@ def match_images(
 
     clock = _Stages(timings)
     out_dir = Path(out_dir)
-    check_matcher(cfg.matcher)
+    cfg = validate(cfg)
     if cfg.estimate and K is None:
         raise InputError("--estimate needs --perspective-K")
     specs = parse_methods(cfg.method, cfg.checkpoint or None)
