@@ -198,18 +198,9 @@ def test_training_and_evaluation_do_not_import_each_other():
 # a <-> b``; the graph above is acyclic with lazy imports counted, so this names a package's
 # __init__ order).
 REASON = re.compile(r"#.*\b(optional|off the start-up path|cycle): \S")
-# the files checked so far (issue 20 went through these); the rest of the library follows when its
-# modules are next touched: add them here
+# every module of the library (issue 20 went through them all)
 REASONED = (
-    "hybridpoint/eval/*.py",
-    "hybridpoint/cli/evaluate.py",
-    "hybridpoint/cli/match.py",
-    "hybridpoint/io.py",
-    "hybridpoint/plots.py",
-    "hybridpoint/shards/*.py",
-    "hybridpoint/geometry/*.py",
-    "hybridpoint/config.py",
-    "hybridpoint/interrupt.py",
+    "hybridpoint/**/*.py",
     "datagen/**/*.py",
     "pipelines/*.py",
 )
@@ -269,8 +260,8 @@ def reasoned_files() -> list[Path]:
 
 
 def test_imports_inside_functions_say_why():
-    """Every import inside a function of the files in REASONED carries its reason (see REASON) on its
-    line(s). The rest of the library follows when its modules are next touched (add them to REASONED)."""
+    """Every import inside a function of the library (REASONED) carries its reason (see REASON) on its
+    line(s): an optional dependency, a heavy module kept off a command's start-up path, or a cycle."""
     bad = {}
     for path in reasoned_files():
         if missing := unreasoned(path.read_text(encoding="utf-8")):

@@ -17,6 +17,9 @@ from pathlib import Path
 import click
 
 from ..clikit import LazyGroup, config_option, given_flags, run_cli
+from ..config import merge, resolve
+from ..interrupt import Interrupted
+from ..io import InputError, read_json
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
@@ -113,11 +116,8 @@ def train_cmd(config_path, out, resume, stop_at, **_):
       hybrid-train --out runs/joint --resume
       torchrun --nproc_per_node 2 -m hybridpoint.cli.train train --shards runs/shapes --out runs/ddp
     """
-    from ..config import merge, resolve
-    from ..interrupt import Interrupted
-    from ..io import read_json
-    from ..training.cells import TrainConfig, train
-    from ..training.loop import NonFiniteLoss
+    from ..training.cells import TrainConfig, train  # off the start-up path: torch
+    from ..training.loop import NonFiniteLoss  # off the start-up path: torch
 
     base = TrainConfig()
     if resume and (out / "config.json").exists():
@@ -131,7 +131,7 @@ def train_cmd(config_path, out, resume, stop_at, **_):
         click.echo(f"hybrid-train: error: {e}", err=True)
         sys.exit(3)
     finally:
-        import torch.distributed as dist
+        import torch.distributed as dist  # off the start-up path: torch
 
         if dist.is_available() and dist.is_initialized():
             dist.destroy_process_group()
@@ -165,8 +165,7 @@ def label_cmd(set_dir, checkpoint, name, out, config_path, **_):
       hybrid-train label runs/images --checkpoint runs/det0/checkpoint.pt --name round1
       hybrid-train label runs/hybrid --checkpoint runs/det1/checkpoint.pt --num-homographies 100 --name round2
     """
-    from ..config import resolve
-    from ..training.adaptation import AdaptationConfig, label_set
+    from ..training.adaptation import AdaptationConfig, label_set  # off the start-up path: torch
 
     cfg = resolve(AdaptationConfig(), config_path, given_flags())
     click.echo(str(label_set(checkpoint, set_dir, out or Path(set_dir) / "labels" / name, cfg)))
@@ -222,11 +221,8 @@ def finetune_cmd(config_path, out, resume, **_):
       hybrid-train finetune --shards runs/h-train-equi185 --shards runs/h-train-kb --steps 600 --out runs/ft
       hybrid-train finetune --out runs/ft --resume
     """
-    from ..config import merge, resolve
-    from ..interrupt import Interrupted
-    from ..io import read_json
-    from ..training.finetune import FinetuneConfig, finetune
-    from ..training.loop import NonFiniteLoss
+    from ..training.finetune import FinetuneConfig, finetune  # off the start-up path: torch
+    from ..training.loop import NonFiniteLoss  # off the start-up path: torch
 
     base = FinetuneConfig()
     if resume and (out / "config.json").exists():
@@ -242,7 +238,7 @@ def finetune_cmd(config_path, out, resume, **_):
         click.echo(f"hybrid-train: error: {e}", err=True)
         sys.exit(3)
     finally:
-        import torch.distributed as dist
+        import torch.distributed as dist  # off the start-up path: torch
 
         if dist.is_available() and dist.is_initialized():
             dist.destroy_process_group()
@@ -282,8 +278,7 @@ def calibrate_cmd(checkpoint, shards, out, thresholds, limit, min_correct_vs_sif
       hybrid-train calibrate runs/ft/checkpoint.pt --shards runs/h-val-equi190 --shards runs/h-val-mei \\
           --out runs/ft/calibrated.pt
     """
-    from ..eval.threshold import DEFAULT_THRESHOLDS, calibrate_threshold
-    from ..io import InputError
+    from ..eval.threshold import DEFAULT_THRESHOLDS, calibrate_threshold  # off the start-up path: torch
 
     try:
         ths = tuple(float(t) for t in thresholds.split(",")) if thresholds else DEFAULT_THRESHOLDS
@@ -311,8 +306,7 @@ def plot_cmd(runs, out, keys, smooth):
       hybrid-train plot runs/demo/finetune --smooth 5 --out runs/demo/finetune/loss.png
       hybrid-train plot runs/a runs/b --keys loss,desc --out runs/compare.png
     """
-    from ..io import InputError
-    from ..plots import plot_metrics
+    from ..plots import plot_metrics  # off the start-up path: cv2
 
     ks = [k.strip() for k in keys.split(",") if k.strip()] if keys else None
     if smooth < 0:
@@ -331,8 +325,8 @@ def model_info_cmd(presets, size, as_json):
     Example:
       hybrid-train model-info --preset paper --size 320
     """
-    from ..models.paper.info import format_summary, model_summary
-    from ..models.paper.presets import PRESETS
+    from ..models.paper.info import format_summary, model_summary  # off the start-up path: torch
+    from ..models.paper.presets import PRESETS  # off the start-up path: torch
 
     summaries = [model_summary(p, size) for p in (presets or PRESETS)]
     if as_json:
@@ -366,7 +360,7 @@ def export_cmd(onnx_path, checkpoint, height, width, dynamic, max_keypoints):
       hybrid-train export --onnx hybridpoint.onnx
       hybrid-train export --onnx hp-480x640.onnx --height 480 --width 640 --checkpoint runs/ft/calibrated.pt
     """
-    from ..models.aliked.export import check_size, export_onnx
+    from ..models.aliked.export import check_size, export_onnx  # off the start-up path: torch
 
     size = check_size(height, width, dynamic)
     click.echo(str(export_onnx(onnx_path, checkpoint, size, max_keypoints)))

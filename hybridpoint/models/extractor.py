@@ -48,7 +48,7 @@ import torch
 from torch import nn
 
 from ..io import InputError
-from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, shipped_checkpoint, to_float_image
+from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint, shipped_checkpoint, to_float_image
 
 PAPER_FAMILY = "hybridpoint"  # the family of a checkpoint whose model_config names none (the paper's network)
 
@@ -201,7 +201,6 @@ class Extractor(nn.Module):
 
     def save(self, path: str | Path, **extra) -> None:
         """Write a checkpoint atomically (``extra``: more top-level keys)."""
-        from .checkpoint import save_checkpoint
 
         save_checkpoint(self.checkpoint_dict(**extra), path)
 

@@ -27,9 +27,17 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
+from ..config import to_dict
+from ..geometry.cameras import camera_from_json
+from ..geometry.homography import compose_homography
 from ..interrupt import Interrupted, check, deferred
 from ..io import InputError, remove_temps, sha256_file
+from ..models.paper.model import HybridPoint
+from ..models.postprocess import logits_to_heatmap, select_keypoints
+from ..shards import ShardSet
+from .labels import label_path, pad_keypoints, read_label_info, write_labels
 
 
 @dataclass
@@ -125,7 +133,6 @@ def sample_adaptation_homographies(
     Each is H = H_R H_s H_k H_h H_T from :func:`compose_homography`, redrawn until the
     warped image sees at least ``min_overlap`` of the original (bounded tries).
     """
-    from ..geometry.homography import compose_homography
 
     out = np.empty((n, 3, 3))
     for j in range(n):
@@ -270,7 +277,6 @@ def resolve_device(name: str) -> torch.device:
 
 def detector_heatmap_fn(net: torch.nn.Module, device: torch.device, amp: bool = True):
     """(n, 1, H, W) images -> (n, H, W) heatmaps of ``net`` (eval mode, no gradients)."""
-    from ..models.postprocess import logits_to_heatmap
 
     net.eval()
     use_amp = amp and device.type == "cuda"
@@ -309,8 +315,6 @@ def label_images(
     Returns:
         (B, M, 3) float32 (x, y, score), best first, NaN-padded (M = cfg.max_keypoints).
     """
-    from ..models.postprocess import select_keypoints
-    from .labels import pad_keypoints
 
     img = torch.from_numpy(np.ascontiguousarray(images)).to(device).float().div_(255.0)[:, None]
     m = None if masks is None else torch.from_numpy(np.ascontiguousarray(masks)).to(device).float()[:, None]
@@ -328,7 +332,6 @@ def label_images(
 
 def _masks_of(cameras: list[str]) -> np.ndarray:
     """(B, H, W) valid masks of fisheye cameras given as JSON (cached per distinct camera)."""
-    from ..geometry.cameras import camera_from_json
 
     cache: dict[str, np.ndarray] = {}
     for c in cameras:
@@ -381,11 +384,6 @@ def label_set(checkpoint: str | Path, set_dir: str | Path, out_dir: str | Path, 
     camera's valid region. SIGTERM / SIGINT stop it between batches, dropping the shard in
     progress (``hybridpoint.interrupt``); the same command resumes.
     """
-    from tqdm import tqdm
-
-    from ..config import to_dict
-    from ..shards import ShardSet
-    from .labels import label_path, read_label_info, write_labels
 
     shards = ShardSet(set_dir)
     if shards.kind not in ("images", "hybrid"):
@@ -426,6 +424,5 @@ def label_set(checkpoint: str | Path, set_dir: str | Path, out_dir: str | Path, 
 
 def load_detector(checkpoint: str | Path, device: torch.device) -> torch.nn.Module:
     """The network of a hybridpoint checkpoint (format per docs/architecture.md), on ``device``."""
-    from ..models.paper.model import HybridPoint
 
     return HybridPoint.load(checkpoint, device=device).net.eval()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 
@@ -56,8 +57,6 @@ def augment(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> 
     noise_sigma = rng.uniform(*cfg.noise_sigma)
     out = np.asarray(image, dtype=np.float32)
     if u[0] < cfg.blur_prob and sigma > 0:
-        import cv2
-
         # ksize 0: OpenCV picks the kernel size from sigma (about 6 sigma + 1)
         out = cv2.GaussianBlur(out, (0, 0), sigmaX=float(sigma), borderType=cv2.BORDER_REFLECT_101)
     if u[1] < cfg.brightness_prob:

@@ -32,9 +32,14 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from .. import interrupt
+from .. import interrupt, shards
+from ..config import to_dict
+from ..geometry.cameras import camera_from_json
 from ..io import InputError
-from ..losses import LossConfig
+from ..losses import LossConfig, descriptor_positives, detector_loss, total_loss
+from ..models.paper.model import HybridPoint, checkpoint_dict
+from ..models.paper.net import CELL, build_model
+from ..models.paper.presets import model_config, preset_name
 from . import loop
 from .augment import AugmentConfig, augment
 from .loop import DistInfo, TrainRun
@@ -178,8 +183,6 @@ class TrainSamples(torch.utils.data.Dataset):
         return out
 
     def _hybrid(self, s: dict, rng: np.random.Generator) -> dict:
-        from ..geometry.cameras import camera_from_json
-        from ..losses import descriptor_positives
 
         fe, views = s["fisheye/image"], s["perspective/image"]
         cam_json = s["fisheye/camera"]
@@ -241,7 +244,6 @@ class EpochBatchSampler(torch.utils.data.Sampler):
 
 def _check_image_sizes(set_dir, ds) -> None:
     """InputError (before anything is written) for stored images the network cannot take."""
-    from ..models.paper.net import CELL
 
     if len(ds) == 0:
         return
@@ -259,7 +261,6 @@ def _check_image_sizes(set_dir, ds) -> None:
 
 def open_training_sets(cfg: TrainConfig, dist_info: DistInfo) -> torch.utils.data.Dataset:
     """This rank's share of every shard set, wrapped as TrainSamples and concatenated."""
-    from .. import shards
 
     kinds, parts = set(), []
     labels = cfg.data.labels or [""] * len(cfg.data.shards)
@@ -319,8 +320,6 @@ def make_loader(dataset, cfg: TrainConfig, dist_info: DistInfo, device: torch.de
 
 def build_network(cfg: TrainConfig) -> nn.Module:
     """A fresh network of preset ``cfg.model``, or the architecture and weights of ``cfg.init``."""
-    from ..models.paper.model import HybridPoint
-    from ..models.paper.net import build_model
 
     if not cfg.init:
         return build_model(cfg.model)
@@ -380,7 +379,6 @@ def compute_losses(
 ) -> dict[str, torch.Tensor]:
     """Scalar losses of one batch: ``loss`` and its parts (``det``; hybrid: ``det_fisheye``,
     ``det_perspective``; joint stage: ``des``). See the module docstring."""
-    from ..losses import detector_loss, total_loss
 
     frac = loss_cfg.min_valid_fraction
     if "image" in batch:
@@ -409,7 +407,6 @@ def compute_losses(
 
 def _check_architecture(path: Path, ckpt: dict, net: nn.Module, cfg: TrainConfig) -> None:
     """InputError if the checkpoint holds another network than the run's config builds."""
-    from ..models.paper.presets import model_config, preset_name
 
     have = getattr(net, "config", None)
     if have is None or ckpt["model_config"] == have.to_dict():
@@ -483,8 +480,6 @@ class CellObjective(loop.Objective):
         """The paper family's checkpoint dict with the loop's state, the run's ``config`` and its
         ``data_position`` (the sampler's order is a function of (seed, rank, epoch): the position
         is the data state)."""
-        from ..config import to_dict
-        from ..models.paper.model import checkpoint_dict
 
         epoch, batch = self.sampler.position(run.step)
         position = {"step": run.step, "epoch": epoch, "batch": batch}

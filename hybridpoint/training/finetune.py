@@ -44,18 +44,27 @@ sample number s * R + r at step s (R samples a step), its draws from that number
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
+from ..config import to_dict
+from ..geometry.cameras import camera_from_json
+from ..geometry.mapping import fisheye_to_perspective, perspective_to_fisheye
 from ..geometry.warp import down_coords, up_coords, upsample
 from ..io import InputError
-from ..models.aliked.model import InferenceConfig
+from ..models.aliked.model import HybridAliked, InferenceConfig, published_weights
+from ..models.aliked.net import AlikedNet, detect
+from ..shards import ShardSet
 from . import loop
 from .augment import JitterConfig, jitter
+from .checkpoint import read_weights
 from .loop import DistInfo, TrainRun
 from .schedule import Schedule, StepSchedule
 
@@ -100,8 +109,6 @@ class FinetuneConfig:
 
 
 def _load_init(net, cfg: FinetuneConfig) -> str:
-    from ..models.aliked.model import published_weights
-    from .checkpoint import read_weights
 
     path = Path(cfg.init) if cfg.init else published_weights(cfg.variant)
     missing, unexpected = net.load_state_dict(read_weights(path), strict=False)
@@ -119,19 +126,12 @@ def _sample_rng(seed: int, number: int) -> np.random.Generator:
 
 def step_loss(student, teacher, sample: dict, cfg: FinetuneConfig, rng: np.random.Generator) -> tuple:
     """The loss of one hybrid sample; returns (loss tensor, dict of floats)."""
-    import torch.nn.functional as F
-
-    from ..geometry.cameras import camera_from_json
-    from ..geometry.mapping import fisheye_to_perspective, perspective_to_fisheye
-    from ..models.aliked.net import detect
 
     s = cfg.inference.fisheye_scale
     camera = camera_from_json(sample["fisheye/camera"])
     fish = np.asarray(sample["fisheye/image"])
     views = np.asarray(sample["perspective/image"])
     if fish.ndim == 3:
-        import cv2
-
         fish = cv2.cvtColor(fish, cv2.COLOR_RGB2GRAY)
         views = np.stack([cv2.cvtColor(v, cv2.COLOR_RGB2GRAY) for v in views])
     Kk, Hk = sample["perspective/K"], sample["perspective/H"]
@@ -254,10 +254,6 @@ class FinetuneObjective(loop.Objective):
         self.sets, self.index, self.init, self.teacher = [], [], "", None
 
     def build(self, dist: DistInfo, device: torch.device, run_dir: Path) -> TrainRun:
-        import copy
-
-        from ..models.aliked.net import AlikedNet
-        from ..shards import ShardSet
 
         cfg = self.cfg
         if not cfg.shards:
@@ -309,8 +305,6 @@ class FinetuneObjective(loop.Objective):
 
     def checkpoint(self, run: TrainRun, state: dict) -> dict:
         """The shipped family's checkpoint dict (with the ``recipe``) and the loop's state."""
-        from ..config import to_dict
-        from ..models.aliked.model import HybridAliked
 
         return {**HybridAliked(run.model, self.cfg.inference).checkpoint_dict(recipe=to_dict(self.cfg)), **state}
 

@@ -25,6 +25,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from ..io import InputError, atomic_path
@@ -84,7 +85,6 @@ def write_labels(
         detector: digest of the detector checkpoint.
         config: the adaptation config (stored as JSON).
     """
-    import h5py
 
     if kind not in LABEL_DATASETS:
         raise InputError(f"{path}: cannot label a '{kind}' set (labels exist for {', '.join(LABEL_DATASETS)})")
@@ -116,7 +116,6 @@ def write_labels(
 
 def read_label_info(path: str | Path) -> LabelInfo:
     """The root attributes of a label file; InputError if it is not one."""
-    import h5py
 
     path = Path(path)
     if not path.is_file():
@@ -169,8 +168,6 @@ class LabelReader:
 
     def _open(self):
         if self._file is None:
-            import h5py
-
             self._file = h5py.File(self.path, "r")
         return self._file
 

@@ -44,8 +44,10 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn as nn
+from tqdm import tqdm
 
 from .. import interrupt
+from ..config import to_dict
 from ..io import InputError, remove_temps, truncate_metrics, write_json_atomic
 from .checkpoint import read_checkpoint, rng_state, set_rng_state, write_checkpoint
 
@@ -112,7 +114,7 @@ class MetricsLog:
         truncate_metrics(self.path, resume_step)
         if tensorboard:
             try:
-                from torch.utils.tensorboard import SummaryWriter
+                from torch.utils.tensorboard import SummaryWriter  # optional: tensorboard
 
                 self.writer = SummaryWriter(str(run_dir / "tensorboard"))
             except ImportError:
@@ -201,7 +203,6 @@ class Objective:
 
     def config_json(self) -> dict:
         """What ``<run>/config.json`` holds."""
-        from ..config import to_dict
 
         return to_dict(self.cfg)
 
@@ -307,7 +308,6 @@ def _save(run: TrainRun, objective: Objective) -> None:
 
 
 def _loop(run: TrainRun, objective: Objective, metrics: MetricsLog, stop_at: int, progress: bool | None) -> None:
-    from tqdm import tqdm
 
     cfg = run.cfg
     ids_path = run.run_dir / f"samples.rank{run.dist.rank}.jsonl"

@@ -61,13 +61,16 @@ import logging
 import warnings
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from ...io import InputError, atomic_path
-from ..checkpoint import to_float_image
+from ..checkpoint import shipped_checkpoint, to_float_image
+from ..paper.model import HybridPoint
+from .model import HybridAliked
 from .net import SDDH, AlikedNet
 
 ONNX_FORMAT = "hybridpoint-onnx"
@@ -284,9 +287,6 @@ def export_onnx(
     ``size`` (H, W): a fixed input size; None: any H and W (``MIN_SIDE``..``MAX_SIDE``).
     ``model``: an already loaded ``HybridAliked`` instead of ``checkpoint``.
     """
-    from ..checkpoint import shipped_checkpoint
-    from ..paper.model import HybridPoint
-    from .model import HybridAliked
 
     if max_keypoints < 1:
         raise InputError(f"--max-keypoints: expected a positive number, got {max_keypoints}")
@@ -304,7 +304,7 @@ def export_onnx(
     if not isinstance(model, HybridAliked):
         raise InputError(f"{name}: ONNX export supports the aliked family (the shipped model's), not this checkpoint")
     _need("onnx", "onnxscript")
-    import onnx
+    import onnx  # optional: onnx
 
     inf = model.inference
     net = copy.deepcopy(model.net).cpu().eval()  # the caller's model stays where and as it was
@@ -376,7 +376,7 @@ def read_metadata(session_or_path) -> dict[str, str]:
     """The metadata_props of an ONNX file (a path) or an onnxruntime InferenceSession."""
     if hasattr(session_or_path, "get_modelmeta"):
         return dict(session_or_path.get_modelmeta().custom_metadata_map)
-    import onnx
+    import onnx  # optional: onnx
 
     model = onnx.load(str(session_or_path), load_external_data=False)
     return {p.key: p.value for p in model.metadata_props}
@@ -386,7 +386,6 @@ def _resize_bilinear(img: np.ndarray, s: float) -> np.ndarray:
     """Bilinear resize by ``s`` on pixel centres to round(W s) x round(H s) (OpenCV INTER_LINEAR)."""
     if s == 1.0:
         return img
-    import cv2
 
     h, w = img.shape
     return cv2.resize(img, (int(round(w * s)), int(round(h * s))), interpolation=cv2.INTER_LINEAR)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from ...io import InputError
 from ..postprocess import select_keypoints
@@ -407,7 +408,6 @@ def fold_batch_norm(net: AlikedNet) -> AlikedNet:
     place; the batch norm becomes an Identity), deformable ones included (their weight and
     bias). conv(x) * g / sqrt(v + e) + (b - m g / sqrt(v + e)) is one convolution with
     scaled weights and a bias: the same function up to float rounding, for inference."""
-    from torch.nn.utils.fusion import fuse_conv_bn_eval
 
     for block in (net.block1, net.block2, net.block3, net.block4):
         for c, b in (("conv1", "bn1"), ("conv2", "bn2")):

@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from ...io import InputError
 from ..checkpoint import (
@@ -175,7 +176,6 @@ def fold_batch_norm(module: nn.Module) -> nn.Module:
     conv(x) * g / sqrt(v + e) + (b - m g / sqrt(v + e)) is one convolution with scaled
     weights and a bias. Only for inference: the folded BN no longer normalises batches.
     """
-    from torch.nn.utils.fusion import fuse_conv_bn_eval
 
     for seq in [m for m in module.modules() if isinstance(m, nn.Sequential)]:
         names = list(seq._modules)
