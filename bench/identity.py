@@ -125,7 +125,7 @@ def main() -> None:
     ap.add_argument(
         "--before",
         default="ae3b747",
-        help="the earlier commit (default: ae3b747, the last before issue 20's refactors)",
+        help="the earlier commit (default: ae3b747, before issue 20's training loop, models/ move and import work)",
     )
     ap.add_argument("--keep", type=Path, help="keep both output trees under this folder")
     args = ap.parse_args()
