@@ -277,3 +277,16 @@ def test_no_file_imports_a_module_both_at_the_top_and_in_a_function():
         if twice := imported_modules(top) & imported_modules(function_imports(source)):
             bad[str(path.relative_to(REPO))] = sorted(twice)
     assert not bad, bad
+
+
+MAX_LINES = 800  # issue 20's bar: no module of the project over 800 lines (the test files aside)
+
+
+def test_no_module_is_over_800_lines():
+    long = {
+        str(p.relative_to(REPO)): n
+        for root in (*PACKAGES, "bench")
+        for p in (REPO / root).rglob("*.py")
+        if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_LINES
+    }
+    assert not long, f"modules over {MAX_LINES} lines: {long}"
