@@ -364,14 +364,3 @@ def write_png_atomic(path: str | os.PathLike, image: np.ndarray, compression: in
     except OSError as e:
         raise OSError(f"{path}: {e}") from None
     write_bytes_atomic(path, data)
-
-
-def truncate_metrics(path: Path, keep_until: int) -> None:
-    """Drop rows after step ``keep_until`` (written by a run that died after its last checkpoint)."""
-    if not path.exists():
-        return
-    rows = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip()]
-    kept = [ln for ln in rows if json.loads(ln)["step"] <= keep_until]
-    if len(kept) != len(rows) or keep_until == 0:
-        with atomic_path(path) as tmp:
-            tmp.write_text("".join(ln + "\n" for ln in kept) if keep_until else "", encoding="utf-8")

@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from .. import interrupt
 from ..config import to_dict
-from ..io import InputError, remove_temps, truncate_metrics, write_json_atomic
+from ..io import InputError, atomic_path, remove_temps, write_json_atomic
 from .checkpoint import read_checkpoint, rng_state, set_rng_state, write_checkpoint
 
 
@@ -101,6 +101,17 @@ def seed_everything(seed: int, rank: int) -> None:
 
 
 # -- metrics ----------------------------------------------------------------------------------
+
+
+def truncate_metrics(path: Path, keep_until: int) -> None:
+    """Drop rows after step ``keep_until`` (written by a run that died after its last checkpoint)."""
+    if not path.exists():
+        return
+    rows = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip()]
+    kept = [ln for ln in rows if json.loads(ln)["step"] <= keep_until]
+    if len(kept) != len(rows) or keep_until == 0:
+        with atomic_path(path) as tmp:
+            tmp.write_text("".join(ln + "\n" for ln in kept) if keep_until else "", encoding="utf-8")
 
 
 class MetricsLog:
