@@ -583,6 +583,9 @@ def summarise(rows: list[dict], kinds: dict, cfg: ProtocolConfig, eps) -> dict:
                 u: bootstrap(ours_rows, peer_rows, u, fn, cfg.bootstrap, cfg.seed) for u in ("location", "image")
             }
         head["ratio"] = head["intervals"]["mms@3"]["location"]["ratio"]
+        seeds = seed_headline(cal, cfg, best)
+        if seeds:
+            head["seeds"] = seeds
         out["headline"] = head
     out["seeds"] = seed_groups(out["all"])
     if cfg.compare:
@@ -642,6 +645,16 @@ def compare_arms(cal: dict, cfg: ProtocolConfig) -> dict:
         else:
             out["by_group"][scope] = entry
     return out
+
+
+def seed_headline(cal: dict, cfg: ProtocolConfig, best: str) -> dict | None:
+    """When ``cfg.ours`` is one seed of a group (``NAME-sN`` beside other ``NAME-sM``): the whole
+    group against the best peer, each pair's value averaged over the seeds, with the intervals
+    of ``compare_arms`` (so the headline is not one seed's luck). None otherwise."""
+    g = re.match(r"^(.+)-s\d+$", cfg.ours)
+    if not g or len(arm_members(cal, g.group(1))) < 2:
+        return None
+    return compare_arms(cal, dataclasses.replace(cfg, compare=f"{g.group(1)},{best}"))
 
 
 def seed_groups(all_: dict) -> dict:

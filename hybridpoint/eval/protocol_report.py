@@ -138,7 +138,32 @@ def headline(summary: dict) -> list[str]:
         if lo is not None and lo > 1.0
         else "The interval includes 1 (or lies below it): the difference is inside the noise, not a result."
     )
-    return [*lines, "", verdict]
+    return [*lines, "", verdict, *seeds_headline(h.get("seeds"))]
+
+
+def seeds_headline(c: dict | None) -> list[str]:
+    """The headline over every training seed of ours (``protocol.seed_headline``), or nothing."""
+    if not c:
+        return []
+    a, b = c["a"], c["b"]
+    loc = c["all"]["mms@3"]["location"]
+    lines = [
+        "",
+        f"Over all {len(c['members'][a])} training seeds ({', '.join(c['members'][a])}; each pair's value averaged "
+        f"over the seeds): MMS@3 {_f(c['all']['mms@3']['a'])} against {b}'s {_f(c['all']['mms@3']['b'])}, ratio "
+        f"{_ci(loc, 'ratio')} (95% bootstrap over {loc['units']} test locations).",
+        "",
+        f"| metric | {a} (seeds averaged) | {b} | {a} - {b} [95% interval, locations] | "
+        "[95% interval, fisheye images] |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for k, e in c["all"].items():
+        img = e["image"]
+        lines.append(
+            f"| {k} | {_f(e['a'])} | {_f(e['b'])} | {_ci(e['location'], nd=3)} | "
+            f"[{_f(img['diff_ci95'][0])}, {_f(img['diff_ci95'][1])}] |"
+        )
+    return lines
 
 
 def comparison_table(c: dict) -> list[str]:

@@ -260,6 +260,37 @@ def test_compare_arms_averages_seeds_per_pair_and_shifts_exactly():
         protocol.compare_arms(cal, ProtocolConfig(compare="hyb"))
 
 
+def test_seed_headline_averages_every_seed_of_ours_against_the_best_peer():
+    """With ours-s0 and ours-s1 whose per-pair mean is 1.25 x the peer's on every pair, the
+    seed headline's MMS@3 ratio is 1.25 with a zero-width interval and its difference the mean
+    of 0.25 x the peer's values (computed here); no group (ours alone, or one seed): none."""
+    from hybridpoint.eval.protocol_report import seeds_headline
+
+    rng = np.random.default_rng(1)
+    peer = rng.uniform(0.2, 0.6, 24)
+    spread = rng.normal(0, 0.03, 24)
+
+    def rows(values):
+        return [
+            {"id": f"p{i}", "location": f"loc{i % 4}", "image": f"im{i // 2}", "group": None,
+             "mms@3": float(v), "correct@3": 50 * float(v), "rot_err": 0.2}
+            for i, v in enumerate(values)
+        ]  # fmt: skip
+
+    cal = {"ours-s0": rows(1.25 * peer + spread), "ours-s1": rows(1.25 * peer - spread), "sift": rows(peer)}
+    c = protocol.seed_headline(cal, ProtocolConfig(ours="ours-s1", bootstrap=200), "sift")
+    assert c["members"] == {"ours": ["ours-s0", "ours-s1"], "sift": ["sift"]}
+    loc = c["all"]["mms@3"]["location"]
+    assert loc["ratio"] == pytest.approx(1.25) and loc["ratio_ci95"] == pytest.approx([1.25, 1.25])
+    assert loc["diff"] == pytest.approx(float(np.mean(0.25 * peer)))
+    assert c["all"]["correct@3"]["image"]["diff"] == pytest.approx(float(np.mean(50 * 0.25 * peer)))
+    assert "Over all 2 training seeds (ours-s0, ours-s1" in "\n".join(seeds_headline(c))
+    assert protocol.seed_headline(cal, ProtocolConfig(ours="sift", bootstrap=200), "ours-s0") is None
+    one = {"ours-s0": cal["ours-s0"], "sift": cal["sift"]}
+    assert protocol.seed_headline(one, ProtocolConfig(ours="ours-s0", bootstrap=200), "sift") is None
+    assert seeds_headline(None) == []
+
+
 def test_bad_calibration_file_and_unknown_method(sets, tmp_path):
     val, test = sets
     bad = tmp_path / "c.json"
