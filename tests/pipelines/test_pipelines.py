@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hybridpoint.shards import verify_set
+from hybridpoint.shards import ShardSet, verify_set
 
 REPO = Path(__file__).resolve().parents[2]
 CUBES = REPO / "data" / "cubemaps"
@@ -209,3 +209,10 @@ def test_shipped_recipe_quick(tmp_path):
     assert rule["checkpoint"] == ft and summary["checkpoints"][ft] == rule["sha256"]
     r = _run(["pipelines.shipped", "--out", str(out), "--quick"], REPO)
     assert "$ hybrid-train finetune" not in r.stdout and "exists, skipped" in r.stdout
+    # pipelines.resolution: the validation and test sets again at 160 px, calibrated and tested again
+    _run(["pipelines.resolution", "--out", str(out), "--size", "160", "--checkpoint", f"ours={ft}", "--quick"], REPO)
+    s160 = json.loads((out / "r160" / "test" / "summary.json").read_text())
+    assert set(s160["methods"]) == {"ours", "start", "sift"} and s160["locations"] == ["crossroads"]
+    assert set(s160["sets"]) == {"h-test-equi190", "h-test-ds"}
+    assert ShardSet(out / "r160" / "h-test-ds").sample(0)["fisheye/image"].shape == (160, 160)
+    assert (out / "r160" / "results.md").read_text().startswith("# Results at 160 px")
