@@ -230,10 +230,10 @@ def soak_set(tmp_path_factory) -> Path:
 
 VERIFY_LOOP = r"""
 import json, subprocess, sys, time
-set_dir, seconds = sys.argv[1], float(sys.argv[2])
+set_dir, seconds, min_runs = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
 end = time.monotonic() + seconds
 runs = []
-while time.monotonic() < end or not runs:
+while time.monotonic() < end or len(runs) < min_runs:
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "verify", set_dir], capture_output=True, text=True)
     runs.append([r.returncode, (r.stdout + r.stderr).strip()[-500:]])
 print(json.dumps(runs))
@@ -266,7 +266,11 @@ def _as_list(batch: list) -> list:
     return batch
 
 
-def reader_soak(set_dir: Path, seconds: float, max_open: int | None = None) -> dict:
+def reader_soak(set_dir: Path, seconds: float, max_open: int | None = None, min_verify: int = 1) -> dict:
+    """Read ``set_dir`` in 4 workers for at least ``seconds`` while a second process verifies it
+    over and over, at least ``min_verify`` times: the reading goes on until the verify loop
+    ends, so every verify run overlaps the reading on a machine of any speed (a loaded CI
+    machine does fewer runs a minute; the count does not depend on it)."""
     import torch
     from torch.utils.data import DataLoader
 
@@ -281,7 +285,7 @@ def reader_soak(set_dir: Path, seconds: float, max_open: int | None = None) -> d
         ds.shards.max_open = max_open
     limit = ds.shards.max_open
     verifier = subprocess.Popen(
-        [sys.executable, "-c", VERIFY_LOOP, str(set_dir), str(seconds)],
+        [sys.executable, "-c", VERIFY_LOOP, str(set_dir), str(seconds), str(min_verify)],
         env=cli_env(),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -322,15 +326,19 @@ def reader_soak(set_dir: Path, seconds: float, max_open: int | None = None) -> d
             if mid is None and elapsed >= seconds / 2:
                 mid = dict(last)
                 rss_mid = {pid: _status(pid)["VmRSS"] for pid in first}
-            if elapsed >= seconds and epochs >= 3:
+            if elapsed >= seconds and epochs >= 3 and verifier.poll() is not None:
+                break
+            if elapsed >= 20 * seconds + 600:  # a verify loop that never ends: check_reader reports it
                 break
         workers_end = {pid: fd_count(pid) for pid in first}  # persistent workers: still alive
         rss_end = {pid: _status(pid)["VmRSS"] for pid in first}
         main_end = fd_count(os.getpid())
     finally:
         del loader  # shuts the workers down
+        if verifier.poll() is None:  # only after the time cap: its runs are lost, check_reader says so
+            verifier.kill()
         try:
-            out, err = verifier.communicate(timeout=seconds + 120)
+            out, err = verifier.communicate(timeout=120)
         finally:
             verifier.kill()
     runs = json.loads(out or "[]")
@@ -401,14 +409,14 @@ FEW_CPUS = "ignore:This DataLoader will create 4 worker processes:UserWarning"  
 @pytest.mark.filterwarnings(FEW_CPUS)
 def test_reader_smoke(small_set):
     """3 s of reading (shards evicted: max_open 3 of 8) beside a verify loop."""
-    check_reader(reader_soak(small_set, 3.0, max_open=3), min_verify=1)
+    check_reader(reader_soak(small_set, 3.0, max_open=3, min_verify=1), min_verify=1)
 
 
 @pytest.mark.soak
 @pytest.mark.filterwarnings(FEW_CPUS)
 def test_reader_soak(soak_set):
     """60 s of reading a 100-shard set (the default max_open, 64) beside a verify loop."""
-    check_reader(reader_soak(soak_set, 60.0), min_verify=10)
+    check_reader(reader_soak(soak_set, 60.0, min_verify=10), min_verify=10)
 
 
 # -- generation ----------------------------------------------------------------------------
