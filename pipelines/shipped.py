@@ -526,7 +526,7 @@ def main(out, panoramas, test_panoramas, checkpoints, seeds, no_ablation, write_
                 log=log,
             )
         summary_a = json.loads(abl.read_text())
-        result["ablation"] = {k: summary_a[k] for k in ("pairs", "images", "locations", "seeds", "comparison")}
+        result["ablation"] = {k: summary_a[k] for k in ("pairs", "images", "locations", "seeds", "comparison", "sets")}
     page = render(result, minutes=(time.perf_counter() - t0) / 60)
     (out / "results.md").write_text(page)
     if write_docs:

@@ -38,6 +38,17 @@ def trim(summary: dict) -> dict:
     return out
 
 
+def _ablation_sets(abl: dict) -> str:
+    """Which pairs the ablation was tested on, from its sets (a summary without them: both kinds)."""
+    names = list(abl.get("sets") or ["h-test", "h-wide"])
+    wide = any(n.startswith("h-wide") for n in names)
+    test = any(n.startswith("h-test") for n in names)
+    far = "the wide pairs (views sampled far off-axis, configs/wide-views.toml)"
+    if test and wide:
+        return f"the test pairs and {far}"
+    return f"{far} only" if wide else "the test pairs only (the wide pairs were not evaluated)"
+
+
 def render(summary: dict, minutes: float | None = None) -> str:
     head = [
         "Generated from `docs/results.json` by `python -m pipelines.shipped_report`; the JSON is the test summary "
@@ -67,8 +78,7 @@ def render(summary: dict, minutes: float | None = None) -> str:
             f"The same recipe and budget, one run per seed, trained on the training locations' hybrid views "
             f"({c['a']}) or on perspective-only views of the same locations ({c['b']}); each run calibrated "
             f"on the validation locations at its training scale (x2), then tested on {abl['pairs']} pairs of "
-            f"{abl['images']} fisheye images of the {len(abl['locations'])} test locations: the test pairs and "
-            "the wide pairs (views sampled far off-axis, configs/wide-views.toml).",
+            f"{abl['images']} fisheye images of the {len(abl['locations'])} test locations: {_ablation_sets(abl)}.",
         ]
         if seeds:
             lines += ["", "| recipe | seeds | MMS@3 | correct@3 | AUC@0.5 |", "| --- | --- | --- | --- | --- |"]

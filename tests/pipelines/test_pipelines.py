@@ -201,7 +201,7 @@ def test_shipped_recipe_quick(tmp_path):
     assert summary["headline"]["ours"] == "ours" and summary["headline"]["best_peer"] in ("start", "sift", "sift@rect")
     assert any(m.startswith("ours@2 t") for m in summary["all"])  # the checkpoint's own rule, for the record
     result = trim(summary)
-    result["ablation"] = {k: abl[k] for k in ("pairs", "images", "locations", "seeds", "comparison")}
+    result["ablation"] = {k: abl[k] for k in ("pairs", "images", "locations", "seeds", "comparison", "sets")}
     page = (out / "results.md").read_text()
     assert page.endswith(render(result).split("\n\n", 2)[2]) and "The paper's ablation" in page
     ft = str(out / "ft-main" / "checkpoint.pt")
