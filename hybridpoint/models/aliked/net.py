@@ -329,15 +329,9 @@ class AlikedNet(nn.Module):
 
     def dense(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """image (B, 1 or 3, H, W) in [0, 1] -> feature map (B, dim, H, W) unit per pixel, score map (B, 1, H, W)."""
-        if image.shape[1] == 1:
-            image = image.expand(-1, 3, -1, -1)
-        h, w = image.shape[-2:]
-        ph, pw = (-h) % 32, (-w) % 32
-        pad = (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2)
-        if ph or pw:
-            image = F.pad(image, pad, mode="replicate")
+        image, pad, (h, w) = _pad32(image)
         fmap, score = self.dense_padded(image)
-        if ph or pw:
+        if any(pad):
             fmap = fmap[..., pad[2] : pad[2] + h, pad[0] : pad[0] + w]
             score = score[..., pad[2] : pad[2] + h, pad[0] : pad[0] + w]
         return fmap, score
@@ -365,13 +359,7 @@ class AlikedNet(nn.Module):
         are upsampled and summed (equal to ``dense``'s score up to float rounding): nothing
         of dim channels is made at full resolution. The fast path of inference and fine-tuning.
         """
-        if image.shape[1] == 1:
-            image = image.expand(-1, 3, -1, -1)
-        h, w = image.shape[-2:]
-        ph, pw = (-h) % 32, (-w) % 32
-        pad = (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2)
-        if ph or pw:
-            image = F.pad(image, pad, mode="replicate")
+        image, pad, (h, w) = _pad32(image)
         x1 = self.block1(image)
         x2 = self.block2(self.pool2(x1))
         x3 = self.block3(self.pool4(x2))
@@ -394,13 +382,26 @@ class AlikedNet(nn.Module):
         for part, wj in zip(coarse, blocks[1:]):
             s = s + F.interpolate(F.conv2d(part, wj), **up)
         score = torch.sigmoid(self.score_head[1:](s))
-        if ph or pw:
+        if any(pad):
             score = score[..., pad[2] : pad[2] + h, pad[0] : pad[0] + w]
         return FeatureField([x1, *coarse], (h, w), (pad[0], pad[2]), lift=self.conv1), score
 
     def descriptors(self, fmap, keypoints: list[torch.Tensor]) -> list[torch.Tensor]:
         """SDDH descriptors at ``keypoints`` from a feature map (B, dim, H, W) or a ``FeatureField``."""
         return self.desc_head(fmap, keypoints)
+
+
+def _pad32(image: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int, int, int], tuple[int, int]]:
+    """A gray image as 3 channels, replicate-padded (centred) to multiples of 32; the F.pad
+    tuple (left, right, top, bottom) and the original (H, W)."""
+    if image.shape[1] == 1:
+        image = image.expand(-1, 3, -1, -1)
+    h, w = image.shape[-2:]
+    ph, pw = (-h) % 32, (-w) % 32
+    pad = (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2)
+    if ph or pw:
+        image = F.pad(image, pad, mode="replicate")
+    return image, pad, (h, w)
 
 
 def fold_batch_norm(net: AlikedNet) -> AlikedNet:
