@@ -122,6 +122,18 @@ def read_checkpoint(path: str | Path, trusted: bool = False) -> dict:
     return ckpt
 
 
+def inference_settings(cls, d):
+    """A family's inference settings dataclass ``cls`` from ``d`` (an instance, a dict, or None:
+    the defaults); InputError for a key the dataclass has not."""
+    if isinstance(d, cls):
+        return d
+    d = dict(d or {})
+    known = {f.name for f in dataclasses.fields(cls)}
+    if set(d) - known:
+        raise InputError(f"inference config: unknown keys {sorted(set(d) - known)}")
+    return cls(**d)
+
+
 class Extractor(nn.Module):
     """The contract of every model family (see the module docstring). A subclass sets ``net``
     (its network, with a ``config``) and ``inference`` (its settings dataclass) and

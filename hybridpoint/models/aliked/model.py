@@ -25,7 +25,7 @@ import torch
 from ...geometry.warp import down_coords, upsample
 from ...io import InputError
 from ..checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint, strip_prefixes
-from ..extractor import Extractor, register_family
+from ..extractor import Extractor, inference_settings, register_family
 from .net import FAMILY, AlikedNet, aliked_config, detect, fold_batch_norm
 
 # Detection thresholds a calibration tries on the family's score (a sigmoid map; the published
@@ -61,16 +61,6 @@ def published_weights(variant: str) -> Path:
     return Path(list(spec.submodule_search_locations)[0]) / "pretrained_weights" / f"{variant}.pth"
 
 
-def _inference_config(d):
-    if isinstance(d, InferenceConfig):
-        return d
-    d = dict(d or {})
-    known = {f.name for f in dataclasses.fields(InferenceConfig)}
-    if set(d) - known:
-        raise InputError(f"inference config: unknown keys {sorted(set(d) - known)}")
-    return InferenceConfig(**d)
-
-
 @register_family(FAMILY)
 class HybridAliked(Extractor):
     """Load, save and extract with an ``AlikedNet`` (see the module docstring).
@@ -89,7 +79,7 @@ class HybridAliked(Extractor):
     def __init__(self, net: AlikedNet | str = "aliked-n16", inference=None):
         super().__init__()
         self.net = net if isinstance(net, AlikedNet) else AlikedNet(net)
-        self.inference = _inference_config(inference)
+        self.inference = inference_settings(InferenceConfig, inference)
 
     def checkpoint_dict(self, **extra) -> dict:
         return {
@@ -112,7 +102,7 @@ class HybridAliked(Extractor):
     def from_checkpoint(cls, ckpt: dict, path: str | Path, device=None) -> HybridAliked:
         try:
             net = AlikedNet(aliked_config(ckpt["model_config"]))
-            inf = _inference_config(ckpt.get("inference"))
+            inf = inference_settings(InferenceConfig, ckpt.get("inference"))
         except InputError as e:
             raise InputError(f"{path}: {e}") from None
         state = {k: v.float() if v.is_floating_point() else v for k, v in strip_prefixes(ckpt["model"]).items()}

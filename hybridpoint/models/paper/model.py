@@ -26,7 +26,7 @@ from ..checkpoint import (
     CHECKPOINT_VERSION,
     strip_prefixes,
 )
-from ..extractor import PAPER_FAMILY, Extractor, register_family
+from ..extractor import PAPER_FAMILY, Extractor, inference_settings, register_family
 from ..postprocess import logits_to_heatmap, sample_descriptors, select_keypoints
 from .net import HybridPointNet, build_model
 from .presets import CELL, ModelConfig, model_config
@@ -76,7 +76,7 @@ class HybridPoint(Extractor):
     def __init__(self, net: HybridPointNet | str | ModelConfig | dict = "paper", inference=None):
         super().__init__()
         self.net = net if isinstance(net, HybridPointNet) else build_model(net)
-        self.inference = _paper_inference(inference)
+        self.inference = inference_settings(PaperInference, inference)
 
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
         return self.net(images)
@@ -190,16 +190,6 @@ def fold_batch_norm(module: nn.Module) -> nn.Module:
                 seq._modules[a] = fuse_conv_bn_eval(conv, bn)
                 seq._modules[b] = nn.Identity()
     return module
-
-
-def _paper_inference(d) -> PaperInference:
-    if isinstance(d, PaperInference):
-        return d
-    d = dict(d or {})
-    known = {f.name for f in dataclasses.fields(PaperInference)}
-    if set(d) - known:
-        raise InputError(f"inference config: unknown keys {sorted(set(d) - known)}")
-    return PaperInference(**d)
 
 
 def _padded(hw) -> tuple[int, int]:
