@@ -19,6 +19,7 @@ thing for every score. The exact definitions are in docs/evaluation.md.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -30,6 +31,7 @@ Mapping = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 # Per-pair keys written for each eps (see pair_metrics).
 METRIC_NAMES = ("rep", "mms", "precision")
+FAILURE_IS_ZERO = ("rep", "mms")  # aggregate(): a pair with no kept shared keypoint scores 0
 
 
 @dataclass
@@ -199,15 +201,21 @@ def format_eps(e: float) -> str:
 def aggregate(rows: list[dict], eps: tuple[float, ...]) -> dict:
     """Mean over pairs: ``pairs``, ``rep@e``, ``mms@e``, ``precision@e``, ``matches``.
 
-    Pairs where a value is undefined (NaN: no shared keypoints, or no matches for
-    precision) are left out of that value's mean; a value undefined for every pair
-    is None.
+    A pair where the method kept no keypoint in the shared region (rep and mms NaN)
+    counts 0 in the rep and mms means: it found nothing to repeat or match there, a
+    failure, as a failed rotation estimate counts as an error above every threshold
+    (leaving such pairs out would reward a method, or a threshold, for detecting
+    nothing on the hard pairs). Precision is undefined where there is no match and
+    those pairs are left out of its mean. A value with no defined pair is None.
     """
     out: dict = {"pairs": len(rows)}
     for name in METRIC_NAMES:
         for e in eps:
             key = f"{name}@{format_eps(e)}"
-            out[key] = _nanmean([r[key] for r in rows])
+            values = [r[key] for r in rows]
+            if name in FAILURE_IS_ZERO and rows:
+                values = [0.0 if v is None or not math.isfinite(v) else v for v in values]
+            out[key] = _nanmean(values)
     out["matches"] = _nanmean([r["matches"] for r in rows])
     return out
 

@@ -260,6 +260,39 @@ def test_compare_arms_averages_seeds_per_pair_and_shifts_exactly():
         protocol.compare_arms(cal, ProtocolConfig(compare="hyb"))
 
 
+def test_a_pair_with_no_kept_keypoint_counts_zero_in_tables_and_comparisons_alike():
+    """A pair where a method kept nothing in the shared region (mms and rep NaN) is its failure:
+    the calibrated table's mean (protocol.aggregate) and the comparison's (compare_arms) both
+    count it 0, so the page's tables and intervals describe the same numbers."""
+    mms = [0.4, float("nan"), 0.2, 0.6]
+
+    def rows(values):
+        return [
+            {
+                "id": f"p{i}",
+                "location": f"loc{i % 2}",
+                "image": f"im{i}",
+                "group": None,
+                "n1": 0 if np.isnan(v) else 10,
+                "n2": 0 if np.isnan(v) else 10,
+                "matches": 0 if np.isnan(v) else 5,
+                "rep@3": v,
+                "mms@3": v,
+                "precision@3": float("nan") if np.isnan(v) else 0.8,
+                "correct@3": 0 if np.isnan(v) else 4,
+                "rot_err": None,
+            }
+            for i, v in enumerate(values)
+        ]
+
+    expected = (0.4 + 0.0 + 0.2 + 0.6) / 4
+    agg = protocol.aggregate(rows(mms), (3.0,))
+    assert agg["mms@3"] == pytest.approx(expected) and agg["rep@3"] == pytest.approx(expected)
+    assert agg["precision@3"] == pytest.approx(0.8)  # undefined without matches: left out
+    c = protocol.compare_arms({"a": rows(mms), "b": rows([0.1] * 4)}, ProtocolConfig(compare="a,b", bootstrap=50))
+    assert c["all"]["mms@3"]["a"] == pytest.approx(expected)
+
+
 def test_seed_headline_averages_every_seed_of_ours_against_the_best_peer():
     """With ours-s0 and ours-s1 whose per-pair mean is 1.25 x the peer's on every pair, the
     seed headline's MMS@3 ratio is 1.25 with a zero-width interval and its difference the mean
