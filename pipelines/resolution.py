@@ -12,8 +12,10 @@ ranking holds at another resolution.
     python -m pipelines.resolution --out runs/smoke --size 480 --quick    # after pipelines.shipped --quick
 
 Writes ``OUT/r<SIZE>/`` (the sets ``h-val-*``, ``h-test-*``, ``cal/``, ``test/`` and
-``results.md``). A view draw whose footprint touches the fisheye's border may be redrawn at the
-other size (the valid region is checked in stored pixels), so a few views differ.
+``results.md``); ``--write-docs`` also writes that page and its summary as
+``docs/results-r<SIZE>.{md,json}`` (checkpoint paths relative to the repository). A view
+draw whose footprint touches the fisheye's border may be redrawn at the other size (the
+valid region is checked in stored pixels), so a few views differ.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from hybridpoint.io import write_json_atomic, write_text_atomic
 
 from . import steps
 from .shipped import SHIPPED, parse_checkpoints
+from .shipped_report import REPO, trim
 
 PEERS = "start,sift,aliked-t16,sift@rect"  # the untrained start, the classical and the learned peer, the control
 
@@ -53,6 +56,19 @@ def resized_set(src: Path, out: Path, size: int, log) -> Path:
     return out
 
 
+def page(summary: dict, size: int) -> str:
+    """The results page of a summary of this pipeline (a pure function of it)."""
+    title = f"Results at {size} px fisheye images (views 320 px): calibrated and tested again"
+    first, _, rest = render_summary(summary, title=title).partition("\n\n")
+    note = (
+        f"Made by `python -m pipelines.resolution --size {size}` after `pipelines.shipped`: the validation "
+        f"and test sets of that run made again with the fisheye images stored at {size} px (the same renders "
+        "and view draws), every method calibrated again on the validation pairs and tested once. It chooses "
+        "nothing that ships: the shipped rule was chosen at 320 px."
+    )
+    return f"{first}\n\n{note}\n\n{rest}"
+
+
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option(
     "--out",
@@ -71,8 +87,9 @@ def resized_set(src: Path, out: Path, size: int, log) -> Path:
 )
 @click.option("--peers", default=PEERS, show_default=True, help="The other methods (hybrid-eval --methods names).")
 @click.option("--scales", default="1,1.5,2", show_default=True, help="Fisheye scales the calibration tries.")
+@click.option("--write-docs", is_flag=True, help="Also write docs/results-r<SIZE>.md and .json.")
 @click.option("--quick", is_flag=True, help="Smoke-test sizes (after pipelines.shipped --quick): SIFT as the peer.")
-def main(out, size, checkpoints, peers, scales, quick) -> None:
+def main(out, size, checkpoints, peers, scales, write_docs, quick) -> None:
     """Calibrate and test every method again with the fisheye images at another resolution.
 
     \b
@@ -114,8 +131,11 @@ def main(out, size, checkpoints, peers, scales, quick) -> None:
             *("--calibration", cal, "--methods", methods, *grid, "--ours", ours, "--out", summary.parent),
             log=log,
         )
-    title = f"Results at {size} px fisheye images (views 320 px): calibrated and tested again"
-    write_text_atomic(base / "results.md", render_summary(json.loads(summary.read_text()), title=title))
+    result = trim(json.loads(summary.read_text()))
+    write_text_atomic(base / "results.md", page(result, size))
+    if write_docs:
+        write_json_atomic(REPO / "docs" / f"results-r{size}.json", result)
+        write_text_atomic(REPO / "docs" / f"results-r{size}.md", page(result, size))
     print(f"\nwrote {base / 'results.md'} ({(time.perf_counter() - t0) / 60:.1f} min)")
 
 

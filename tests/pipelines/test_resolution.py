@@ -46,3 +46,16 @@ def test_a_set_made_again_at_another_size_keeps_its_views(tmp_path):
                 assert d.max() <= 1 and d.mean() < 0.01
     assert same_views >= 5  # of 6: a draw near the fisheye's border may be redrawn at the other size
     assert json.loads((out / "index.json").read_text())["config"]["perspectives"]["seed"] == 9
+
+
+def test_the_page_names_its_size_and_repository_relative_checkpoints():
+    from pipelines.resolution import page, trim
+
+    inside = REPO / "hybridpoint" / "weights" / "hybridpoint-aliked-n16.pt"
+    summary = {"checkpoints": {str(inside): "ab" * 32, "/elsewhere/run/checkpoint.pt": "cd" * 32}}
+    got = trim(summary)
+    assert set(got["checkpoints"]) == {"hybridpoint/weights/hybridpoint-aliked-n16.pt", "/elsewhere/run/checkpoint.pt"}
+    committed = json.loads((REPO / "docs" / "results.json").read_text())  # a whole summary of the protocol
+    text = page(committed, 480)
+    assert text.startswith("# Results at 480 px fisheye images") and "--size 480" in text
+    assert "## Headline" in text
