@@ -28,11 +28,17 @@ over ours (the speed-up of the fast path).
 
     python bench/extract.py                           # 320, 480, 640 px; 1 and 2 threads
     python bench/extract.py --sizes 480 --threads 1 --repeat 3
+    python bench/extract.py --sizes 480 --threads 1 --fisheye-scale 1.5   # the scale calibrated at 480 px
+
+``--fisheye-scale`` replaces the model's scale rule for the whole run (the file's x2 was
+chosen on 320 px fisheye images; at 480 px the calibration chooses x1.5:
+docs/results-r480.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import tempfile
@@ -118,11 +124,16 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", default="1,2", help="torch / OpenCV thread counts, comma list")
     ap.add_argument("--repeat", type=int, default=5, help="timed calls per measurement (median)")
     ap.add_argument("--ratio-size", type=int, default=480, help="fisheye size of the RATIO lines")
+    ap.add_argument("--fisheye-scale", type=float, help="replace the model's fisheye scale rule (default: its own)")
     ap.add_argument("--location", default="crossroads", help="cube map of data/cubemaps the images come from")
     a = ap.parse_args(argv)
     sizes = [int(s) for s in a.sizes.split(",")]
     threads = [int(t) for t in a.threads.split(",")]
     model = HybridPoint.load()
+    if a.fisheye_scale is not None:
+        if not a.fisheye_scale > 0:
+            ap.error("--fisheye-scale must be > 0")
+        model = type(model)(model.net, dataclasses.replace(model.inference, fisheye_scale=a.fisheye_scale)).eval()
     s = model.inference.fisheye_scale
     ref = reference_aliked()
     sift = cv2.SIFT_create(nfeatures=1000)
