@@ -171,7 +171,13 @@ def test_empty_cases():
     agg = metrics.aggregate([got, {**got, "rep@3": 0.5, "mms@3": 0.25, "precision@3": 1.0, "matches": 4}], (3.0,))
     # the empty pair is a failure for rep and mms (0 in the mean), undefined for precision (left out)
     assert agg == {"pairs": 2, "rep@3": 0.25, "mms@3": 0.125, "precision@3": 1.0, "matches": 2.0}
-    assert metrics.aggregate([got], (3.0,)) == {"pairs": 1, "rep@3": 0.0, "mms@3": 0.0, "precision@3": None, "matches": 0.0}
+    assert metrics.aggregate([got], (3.0,)) == {
+        "pairs": 1,
+        "rep@3": 0.0,
+        "mms@3": 0.0,
+        "precision@3": None,
+        "matches": 0.0,
+    }
     assert metrics.aggregate([], (3.0,))["mms@3"] is None
 
 
