@@ -12,7 +12,8 @@ import numpy as np
 from hybridpoint.io import read_image
 from hybridpoint.shards import ShardSet, verify_set
 from pipelines import steps
-from pipelines.resolution import resized_set
+from pipelines.resolution import page, resized_set
+from pipelines.shipped_report import trim
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -49,8 +50,6 @@ def test_a_set_made_again_at_another_size_keeps_its_views(tmp_path):
 
 
 def test_the_page_names_its_size_and_repository_relative_checkpoints():
-    from pipelines.resolution import page, trim
-
     inside = REPO / "hybridpoint" / "weights" / "hybridpoint-aliked-n16.pt"
     summary = {"checkpoints": {str(inside): "ab" * 32, "/elsewhere/run/checkpoint.pt": "cd" * 32}}
     got = trim(summary)
