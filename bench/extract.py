@@ -2,8 +2,9 @@
 same real-scene images, and the dense network against the machine's own matmul rate.
 
 Inputs: an equidistant 185-degree fisheye image rendered from a cube map of data/cubemaps at
-each ``--sizes`` (320, 480, 640 px), and a 90-degree perspective view rendered from it at
-the same size (bench/match.py's ``make_inputs``). For each thread count of ``--threads``
+each ``--sizes`` (320, 480, 640 px), and a 90-degree perspective view of the same scene at
+``--perspective-size`` px (320: the size of the views of every evaluation set, and the
+issue's; 0: the fisheye's size), both from bench/match.py's ``make_inputs``. For each thread count of ``--threads``
 (torch and OpenCV both), median ms per image over ``--repeat`` calls of:
 
 - ``ours``: ``HybridPoint.load().extract`` (the shipped model, its own inference rule):
@@ -124,6 +125,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", default="1,2", help="torch / OpenCV thread counts, comma list")
     ap.add_argument("--repeat", type=int, default=5, help="timed calls per measurement (median)")
     ap.add_argument("--ratio-size", type=int, default=480, help="fisheye size of the RATIO lines")
+    ap.add_argument("--perspective-size", type=int, default=320, help="perspective image px (0: the fisheye's)")
     ap.add_argument("--fisheye-scale", type=float, help="replace the model's fisheye scale rule (default: its own)")
     ap.add_argument("--location", default="crossroads", help="cube map of data/cubemaps the images come from")
     a = ap.parse_args(argv)
@@ -143,12 +145,20 @@ def main(argv=None) -> int:
             d = Path(tmp) / str(n)
             d.mkdir()
             fe, pe, _, _ = make_inputs(d, a.location, n)
+            if a.perspective_size:
+                p = Path(tmp) / f"{n}-perspective"
+                p.mkdir()
+                _, pe, _, _ = make_inputs(p, a.location, a.perspective_size)
             images[n] = (cv2.imread(str(fe), cv2.IMREAD_GRAYSCALE), cv2.imread(str(pe), cv2.IMREAD_GRAYSCALE))
     ref_model = reference_model(model)
     net = model._inference_net()  # what extract runs
     gflop = {n: flops(net.features, (round(n * s), round(n * s))) / 1e9 for n in sizes}
     gflop_dense = {n: flops(model.net.dense, (round(n * s), round(n * s))) / 1e9 for n in sizes}
-    print(f"shipped model: {model.config.variant}, fisheye_scale {s:g}; images from data/cubemaps/{a.location}")
+    psize = f"{a.perspective_size} px" if a.perspective_size else "the fisheye's size"
+    print(
+        f"shipped model: {model.config.variant}, fisheye_scale {s:g}; images from data/cubemaps/{a.location}; "
+        f"perspective images {psize}"
+    )
     print(f"{'threads':>7} {'size':>5} {'what':<24} {'ms':>9}")
     rows = {}
     for t in threads:
@@ -198,7 +208,8 @@ def main(argv=None) -> int:
         report(
             "extract_pair_vs_sift",
             pair / (m["sift fisheye"] + m["sift perspective"]),
-            f"ours (fisheye {a.ratio_size} px with its rule + perspective) over SIFT on the same images, {t0} thread",
+            f"ours (fisheye {a.ratio_size} px with its rule + perspective {psize}) over SIFT on the same images, "
+            f"{t0} thread",
             "<= 8",
         )
         report(
