@@ -140,16 +140,17 @@ def main(argv=None) -> int:
     ref = reference_aliked()
     sift = cv2.SIFT_create(nfeatures=1000)
     images = {}
+    gray = partial(cv2.imread, flags=cv2.IMREAD_GRAYSCALE)
     with tempfile.TemporaryDirectory() as tmp:
+        fixed = None  # the perspective image at --perspective-size: one for every fisheye size
+        if a.perspective_size:
+            (Path(tmp) / "perspective").mkdir()
+            fixed = gray(str(make_inputs(Path(tmp) / "perspective", a.location, a.perspective_size)[1]))
         for n in sizes:
             d = Path(tmp) / str(n)
             d.mkdir()
             fe, pe, _, _ = make_inputs(d, a.location, n)
-            if a.perspective_size:
-                p = Path(tmp) / f"{n}-perspective"
-                p.mkdir()
-                _, pe, _, _ = make_inputs(p, a.location, a.perspective_size)
-            images[n] = (cv2.imread(str(fe), cv2.IMREAD_GRAYSCALE), cv2.imread(str(pe), cv2.IMREAD_GRAYSCALE))
+            images[n] = (gray(str(fe)), fixed if fixed is not None else gray(str(pe)))
     ref_model = reference_model(model)
     net = model._inference_net()  # what extract runs
     gflop = {n: flops(net.features, (round(n * s), round(n * s))) / 1e9 for n in sizes}

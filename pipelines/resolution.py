@@ -132,10 +132,11 @@ def main(out, size, checkpoints, peers, scales, write_docs, quick) -> None:
             log=log,
         )
     result = trim(json.loads(summary.read_text()))
-    write_text_atomic(base / "results.md", page(result, size))
+    text = page(result, size)
+    write_text_atomic(base / "results.md", text)
     if write_docs:
         write_json_atomic(REPO / "docs" / f"results-r{size}.json", result)
-        write_text_atomic(REPO / "docs" / f"results-r{size}.md", page(result, size))
+        write_text_atomic(REPO / "docs" / f"results-r{size}.md", text)
     print(f"\nwrote {base / 'results.md'} ({(time.perf_counter() - t0) / 60:.1f} min)")
 
 

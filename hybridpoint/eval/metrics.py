@@ -213,11 +213,16 @@ def aggregate(rows: list[dict], eps: tuple[float, ...]) -> dict:
         for e in eps:
             key = f"{name}@{format_eps(e)}"
             values = [r[key] for r in rows]
-            if name in FAILURE_IS_ZERO and rows:
-                values = [0.0 if v is None or not math.isfinite(v) else v for v in values]
+            if name in FAILURE_IS_ZERO:
+                values = [failure_is_zero(v) for v in values]
             out[key] = _nanmean(values)
     out["matches"] = _nanmean([r["matches"] for r in rows])
     return out
+
+
+def failure_is_zero(value) -> float:
+    """A pair's rep or mms for a mean: undefined (None / NaN: no kept shared keypoint) is 0."""
+    return 0.0 if value is None or not math.isfinite(value) else value
 
 
 def _nanmean(values) -> float | None:

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -537,7 +536,7 @@ def bootstrap(a: list[dict], b: list[dict], unit: str, value, n: int, seed: int)
 
 def _values():
     return {
-        "mms@3": lambda r: 0.0 if r["mms@3"] is None or not math.isfinite(r["mms@3"]) else r["mms@3"],
+        "mms@3": lambda r: metrics.failure_is_zero(r["mms@3"]),
         "correct@3": lambda r: r["correct@3"],
         "rot_auc@0.5": lambda r: float(pair_auc(np.array([r["rot_err"]], np.float64), 0.5)[0]),
     }
