@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +28,7 @@ from ...io import InputError
 from ..checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint, strip_prefixes
 from ..extractor import Extractor, inference_settings, register_family
 from .net import FAMILY, AlikedNet, aliked_config, detect, fold_batch_norm
+from .strips import Workspace, inference_features
 
 # Detection thresholds a calibration tries on the family's score (a sigmoid map; the published
 # default is 0.2, the shipped model's 0.15), and the floor below them that their features are
@@ -137,6 +139,15 @@ class HybridAliked(Extractor):
         """Batch norms folded (aliked.fold_batch_norm); channels-last weights on CPU come with the base class."""
         return fold_batch_norm(net)
 
+    def _workspace(self) -> Workspace:
+        """This thread's buffers for ``strip_features`` (each result is used before the next call)."""
+        local = self.__dict__.get("_workspaces")  # in __dict__: not a submodule, not in state_dict
+        if local is None:
+            local = self.__dict__["_workspaces"] = threading.local()
+        if not hasattr(local, "ws"):
+            local.ws = Workspace()
+        return local.ws
+
     def _extract_thresholds(self, imgs, flags, masks, thresholds, max_keypoints, nms_radius, border, batch_size):
         inf = self.inference
         net = self._inference_net()
@@ -145,7 +156,8 @@ class HybridAliked(Extractor):
             t = im[0].cpu().numpy()
             s = inf.fisheye_scale if fl else inf.perspective_scale
             x = torch.from_numpy(np.ascontiguousarray(upsample(t, s)))[None, None].to(self.device)
-            fmap, score = net.features(x)  # the feature map read at the keypoints only
+            # the feature map read at the keypoints only; on a CPU strip by strip in reused buffers
+            fmap, score = inference_features(net, x, workspace=self._workspace())
             vm = None
             if masks[i] is not None:
                 m = np.asarray(masks[i], dtype=np.uint8)

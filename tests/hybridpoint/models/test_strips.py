@@ -1,0 +1,120 @@
+"""strip_features (the CPU inference form of AlikedNet.features, models/aliked/strips.py)
+against AlikedNet.features and dense on the unfolded network: the same score map and
+feature field on padded and unpadded sizes, a batch, strip heights that do and do not
+divide the image; the compiled SELU against torch's; the row interpolation against
+F.interpolate; reused workspaces."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from hybridpoint.models import HybridPoint
+from hybridpoint.models.aliked import strips
+from hybridpoint.models.aliked.net import fold_batch_norm
+
+from .test_aliked import scene
+
+
+@pytest.fixture(scope="module")
+def nets():
+    """The shipped network (distinct score peaks) as it is, and its inference copy."""
+    net = HybridPoint.load().net.eval()
+    inf = fold_batch_norm(copy.deepcopy(net)).to(memory_format=torch.channels_last)
+    return net, inf
+
+
+def _image(size, batch=1):
+    imgs = [torch.from_numpy(scene(size, seed=k)).float().div(255) for k in range(batch)]
+    return torch.stack(imgs)[:, None]
+
+
+@pytest.mark.parametrize(
+    "size, batch, rows",
+    [((96, 128), 1, 32), ((97, 130), 1, 16), ((120, 144), 2, 40), ((64, 64), 1, 8)],
+)
+def test_strips_equal_features_and_dense(nets, size, batch, rows):
+    """Against the unfolded network's dense maps (the reference) and features: score map,
+    the four field parts, the field's dense map; rows that divide the padded height or not."""
+    net, inf = nets
+    x = _image(size, batch)
+    with torch.no_grad():
+        fmap, score = net.dense(x)
+        field_ref, score_ref = net.features(x)
+        field, got = strips.strip_features(inf, x, rows=rows)
+    assert got.shape == score.shape and field.shape == field_ref.shape
+    torch.testing.assert_close(got, score, atol=1e-5, rtol=0)
+    torch.testing.assert_close(field.dense(), fmap, atol=1e-5, rtol=0)
+    for a, b in zip(field.parts, field_ref.parts):
+        torch.testing.assert_close(a, b, atol=2e-5, rtol=1e-5)
+
+
+def test_compiled_selu_equals_torch_and_both_paths_agree(nets):
+    """The SELU kernel (torch.compile where it builds, else torch's) against F.selu on values
+    from far negative to positive; strip_features with either SELU gives the same maps."""
+    x = torch.linspace(-30, 8, 4001)
+    y = x.clone()
+    strips.selu_(y)
+    torch.testing.assert_close(y, F.selu(x), atol=1e-6, rtol=1e-6)
+    cl = torch.randn(2, 8, 5, 7).contiguous(memory_format=torch.channels_last)
+    want = F.selu(cl)
+    assert strips.selu_(cl) is cl
+    torch.testing.assert_close(cl, want, atol=1e-6, rtol=1e-6)
+    _, inf = nets
+    x = _image((80, 96))
+    f1, s1 = strips.strip_features(inf, x, compiled=True)
+    f2, s2 = strips.strip_features(inf, x, compiled=False)
+    torch.testing.assert_close(s1, s2, atol=1e-6, rtol=0)
+    torch.testing.assert_close(f1.dense(), f2.dense(), atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("h_in, h_out", [(23, 736), (92, 736), (368, 736), (5, 64), (1, 32)])
+def test_row_lerp_is_interpolate(h_in, h_out):
+    """Two source rows and a weight per output row reproduce F.interpolate (bilinear,
+    align_corners=True) of a map along its rows."""
+    x = torch.randn(1, 3, h_in, 4, generator=torch.Generator().manual_seed(h_in))
+    r0, r1, lam = strips._row_lerp(h_in, h_out, x.device)
+    got = x[:, :, r0] * (1 - lam)[:, None] + x[:, :, r1] * lam[:, None]
+    want = F.interpolate(x, size=(h_out, 4), mode="bilinear", align_corners=True)
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+
+
+def test_workspace_reuse_across_sizes(nets):
+    """One workspace through images of two sizes and back: each result equals a fresh call's."""
+    _, inf = nets
+    ws = strips.Workspace()
+    for size in [(96, 128), (64, 160), (96, 128)]:
+        x = _image(size)
+        f0, s0 = strips.strip_features(inf, x)
+        f1, s1 = strips.strip_features(inf, x, workspace=ws)
+        assert torch.equal(s0, s1) and torch.equal(f0.dense(), f1.dense())
+
+
+def test_strips_check_input(nets):
+    _, inf = nets
+    with pytest.raises(ValueError, match="gray image"):
+        strips.strip_features(inf, torch.zeros(1, 3, 32, 32))
+    with pytest.raises(ValueError, match="multiple of 8"):
+        strips.strip_features(inf, torch.zeros(1, 1, 32, 32), rows=12)
+
+
+def test_extract_runs_the_strips(monkeypatch):
+    """HybridPoint.extract on a CPU makes its maps with strip_features, in one reused workspace
+    (its outputs against the network run by hand: test_extractor.py)."""
+    calls = []
+    real = strips.strip_features
+
+    def spy(net, image, **kw):
+        calls.append(kw.get("workspace"))
+        return real(net, image, **kw)
+
+    monkeypatch.setattr(strips, "strip_features", spy)
+    model = HybridPoint.load()
+    img = scene((120, 144))
+    a = model.extract(img, max_keypoints=100)
+    b = model.extract(img, max_keypoints=100, fisheye=True)
+    assert len(calls) == 2 and calls[0] is calls[1] is not None
+    assert len(a["keypoints"]) > 20 and len(b["keypoints"]) > 20
