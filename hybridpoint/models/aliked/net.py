@@ -164,41 +164,51 @@ class SDDH(nn.Module):
 
     def forward(self, fmap, keypoints: list[torch.Tensor]) -> list[torch.Tensor]:
         """fmap (B, C, H, W) or a ``FeatureField``; keypoints: B tensors (N_i, 2) of (x, y) pixels
-        -> B tensors (N_i, C), unit rows."""
+        -> B tensors (N_i, C), unit rows. From a field, ``_CHUNK`` keypoints at a time (each
+        keypoint's descriptor is its own; the chunks keep the gathered rows in cache)."""
         field = fmap if isinstance(fmap, FeatureField) else None
         b, c, h, w = fmap.shape
-        lim = max(h, w) / 4.0
-        scale = torch.tensor([2.0 / (w - 1), 2.0 / (h - 1)], device=fmap.device, dtype=fmap.dtype)
         out = []
         for i in range(b):
             kp = keypoints[i].to(fmap.dtype)
-            n = len(kp)
-            if n == 0:
+            if len(kp) == 0:
                 out.append(kp.new_zeros((0, c)))
-                continue
-            if field is None:
-                patch = self._patches(fmap[i], kp.long())
+            elif field is None:
+                out.append(self._describe(fmap, i, kp))
             else:
-                patch = field.at(i, self._patch_pixels(kp.long(), h, w).reshape(-1, 2))
-                patch = patch.reshape(c, n, self.kernel, self.kernel).permute(1, 0, 2, 3)
-            off = (
-                self.offset_conv(patch).clamp(-lim, lim)[:, :, 0, 0].view(n, 2, self.n_pos).permute(0, 2, 1)
-            )  # (N, M, 2) x, y
-            if field is None:
-                pos = (kp[:, None] + off) * scale - 1.0
-                feat = F.grid_sample(
-                    fmap[i : i + 1], pos.reshape(1, n * self.n_pos, 1, 2), mode="bilinear", align_corners=True
-                )
-                feat = feat.reshape(c, n, self.n_pos, 1).permute(1, 0, 2, 3)  # (N, C, M, 1)
-            else:
-                feat = field.sample(i, (kp[:, None] + off).reshape(-1, 2))  # (C, N * M)
-                feat = feat.reshape(c, n, self.n_pos, 1).permute(1, 0, 2, 3)  # (N, C, M, 1)
-            feat = F.selu(self.sf_conv(feat)).squeeze(-1)  # (N, C, M)
-            desc = torch.einsum("ncp,pcd->nd", feat, self.agg_weights)
-            out.append(F.normalize(desc, p=2.0, dim=1))
+                out.append(torch.cat([self._describe(field, i, kp[k : k + _CHUNK]) for k in range(0, len(kp), _CHUNK)]))
         return out
 
+    def _describe(self, fmap, i: int, kp: torch.Tensor) -> torch.Tensor:
+        """Image ``i``'s descriptors (N, C) at keypoints ``kp`` (N, 2), from a map or a field."""
+        field = fmap if isinstance(fmap, FeatureField) else None
+        _, c, h, w = fmap.shape
+        lim = max(h, w) / 4.0
+        n = len(kp)
+        if field is None:
+            patch = self._patches(fmap[i], kp.long())
+        else:  # (N * k * k, C) rows -> (N, C, k, k), channels-last in memory
+            patch = field.rows(i, self._patch_pixels(kp.long(), h, w).reshape(-1, 2))
+            patch = patch.view(n, self.kernel, self.kernel, c).permute(0, 3, 1, 2)
+        off = (
+            self.offset_conv(patch).clamp(-lim, lim)[:, :, 0, 0].view(n, 2, self.n_pos).permute(0, 2, 1)
+        )  # (N, M, 2) x, y
+        if field is None:
+            scale = torch.tensor([2.0 / (w - 1), 2.0 / (h - 1)], device=fmap.device, dtype=fmap.dtype)
+            pos = (kp[:, None] + off) * scale - 1.0
+            feat = F.grid_sample(
+                fmap[i : i + 1], pos.reshape(1, n * self.n_pos, 1, 2), mode="bilinear", align_corners=True
+            )
+            feat = feat.reshape(c, n, self.n_pos).permute(1, 2, 0)  # (N, M, C)
+        else:
+            feat = field.sample_rows(i, (kp[:, None] + off).reshape(-1, 2)).view(n, self.n_pos, c)
+        # the 1x1 projection and the M (C x D) aggregations as two matrix products
+        feat = F.selu(feat @ self.sf_conv.weight[:, :, 0, 0].T)  # (N, M, C)
+        desc = feat.reshape(n, self.n_pos * c) @ self.agg_weights.reshape(self.n_pos * c, -1)
+        return F.normalize(desc, p=2.0, dim=1)
 
+
+_CHUNK = 256  # keypoints per piece of SDDH's work on a FeatureField
 _STRIP_PIXELS = 1 << 15  # pixels per strip of AlikedNet.features' full-resolution projection
 
 
@@ -256,8 +266,10 @@ class FeatureField:
             raise TypeError("FeatureField: index with a slice (field[k : k + 1])")
         return FeatureField([p[index] for p in self.parts], self.size, self.offset, self.lift)
 
-    def at(self, i: int, xy: torch.Tensor) -> torch.Tensor:
-        """F of image ``i`` at integer pixels ``xy`` (P, 2) (x, y) of the map -> (dim, P)."""
+    def rows(self, i: int, xy: torch.Tensor) -> torch.Tensor:
+        """F of image ``i`` at integer pixels ``xy`` (P, 2) (x, y) of the map -> (P, dim), a row per
+        pixel (the layout the descriptor head reads: its normalisation and gathers run along
+        contiguous rows)."""
         hp, wp = self.padded
         # each distinct pixel once (a keypoint's patch and sample taps overlap its neighbours')
         idx, inverse = torch.unique(
@@ -266,20 +278,24 @@ class FeatureField:
         qx, qy = idx % wp, idx // wp
         first = self.parts[0][i]
         if first.is_contiguous():
-            cols = [first.reshape(first.shape[0], -1).index_select(1, idx)]
+            cols = [first.reshape(first.shape[0], -1).index_select(1, idx).T]
         else:  # channels-last (inference on CPU): (H, W, C) in memory
-            cols = [first.permute(1, 2, 0).reshape(-1, first.shape[0]).index_select(0, idx).T]
+            cols = [first.permute(1, 2, 0).reshape(-1, first.shape[0]).index_select(0, idx)]
         if self.lift is not None:
-            z = self.lift.weight[:, :, 0, 0] @ cols[0]
-            cols[0] = F.selu(z if self.lift.bias is None else z + self.lift.bias[:, None])
+            z = cols[0] @ self.lift.weight[:, :, 0, 0].T
+            cols[0] = F.selu(z if self.lift.bias is None else z + self.lift.bias)
         g = torch.stack([qx * (2.0 / (wp - 1)) - 1.0, qy * (2.0 / (hp - 1)) - 1.0], dim=-1).to(self.dtype)
         g = g.view(1, -1, 1, 2)
-        for part in self.parts[1:]:
-            cols.append(F.grid_sample(part[i : i + 1], g, mode="bilinear", align_corners=True)[0, :, :, 0])
-        return F.normalize(torch.cat(cols, dim=0), p=2, dim=0).index_select(1, inverse)
+        for part in self.parts[1:]:  # (1, c, P, 1) -> (P, c)
+            cols.append(F.grid_sample(part[i : i + 1], g, mode="bilinear", align_corners=True)[0, :, :, 0].T)
+        return F.normalize(torch.cat(cols, dim=1), p=2, dim=1).index_select(0, inverse)
 
-    def sample(self, i: int, xy: torch.Tensor) -> torch.Tensor:
-        """F of image ``i`` at real positions ``xy`` (P, 2): bilinear, zeros outside -> (dim, P)."""
+    def at(self, i: int, xy: torch.Tensor) -> torch.Tensor:
+        """F of image ``i`` at integer pixels ``xy`` (P, 2) (x, y) of the map -> (dim, P)."""
+        return self.rows(i, xy).T
+
+    def sample_rows(self, i: int, xy: torch.Tensor) -> torch.Tensor:
+        """F of image ``i`` at real positions ``xy`` (P, 2): bilinear, zeros outside -> (P, dim)."""
         h, w = self.size
         x0, y0 = torch.floor(xy[:, 0]), torch.floor(xy[:, 1])
         fx, fy = xy[:, 0] - x0, xy[:, 1] - y0
@@ -288,7 +304,11 @@ class FeatureField:
         wt = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
         wt = wt * ((tx >= 0) & (tx <= w - 1) & (ty >= 0) & (ty <= h - 1))
         q = torch.stack([tx.clamp(0, w - 1), ty.clamp(0, h - 1)], dim=-1).reshape(-1, 2)
-        return (self.at(i, q).reshape(-1, 4, len(xy)) * wt).sum(1)
+        return (self.rows(i, q).view(4, len(xy), -1) * wt[:, :, None]).sum(0)
+
+    def sample(self, i: int, xy: torch.Tensor) -> torch.Tensor:
+        """F of image ``i`` at real positions ``xy`` (P, 2): bilinear, zeros outside -> (dim, P)."""
+        return self.sample_rows(i, xy).T
 
     def dense(self) -> torch.Tensor:
         """The whole map (B, dim, H, W), as ``AlikedNet.dense`` builds it (for checks)."""

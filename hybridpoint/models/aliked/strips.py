@@ -238,20 +238,26 @@ def strip_features(
     x3 = net.block3(x2p)
     x4 = net.block4(net.pool4(x3))
     p3, p4 = net.gate(net.conv3(x3)), net.gate(net.conv4(x4))
-    ups = []  # each coarse share upsampled along the columns: (B, h_j, Wp, 8), and its row weights
+    ups = []  # each coarse share upsampled along the columns: (B, h_j, Wp * 8), and its row weights
     for e in (s2, F.conv2d(p3, w.first[2]), F.conv2d(p4, w.first[3])):
         e = F.interpolate(e, size=(e.shape[2], wp), mode="bilinear", align_corners=True)
-        ups.append((e.permute(0, 2, 3, 1).contiguous(), *_row_lerp(e.shape[2], hp, img.device)))
+        ups.append((e.permute(0, 2, 3, 1).reshape(b, e.shape[2], wp * k8), *_row_lerp(e.shape[2], hp, img.device)))
     # D. the score head per strip
     score = ws.get("score", (b, 1, hp, wp), img, cl=False)
     for r0 in range(0, hp, rows):
         r1 = min(r0 + rows, hp)
         c0, c1_ = max(r0 - 3, 0), min(r1 + 3, hp)
-        s = s1[:, :, c0:c1_].permute(0, 2, 3, 1)  # (B, rows, Wp, 8), a view of s1: not written
+        s = s1[:, :, c0:c1_].permute(0, 2, 3, 1).reshape(b, c1_ - c0, wp * k8)  # a view of s1: not written
         for u, i0, i1, lam in ups:
-            l1 = lam[c0:c1_, None, None]
-            s = torch.addcmul(s, u.index_select(1, i0[c0:c1_]), 1 - l1).addcmul_(u.index_select(1, i1[c0:c1_]), l1)
-        t = act(s).permute(0, 3, 1, 2)  # (B, 8, rows, Wp), channels-last
+            # the strip's rows of the share: a (rows, span) matrix of the two weights of each row times
+            # the span of source rows they read (a few rows; a gather along rows is 10x slower)
+            lo, hi = int(i0[c0]), int(i1[c1_ - 1]) + 1
+            a = torch.zeros((c1_ - c0, hi - lo), dtype=s.dtype, device=s.device)
+            r = torch.arange(c1_ - c0, device=s.device)
+            a.index_put_((r, i0[c0:c1_] - lo), 1 - lam[c0:c1_], accumulate=True)
+            a.index_put_((r, i1[c0:c1_] - lo), lam[c0:c1_], accumulate=True)
+            s = torch.baddbmm(s, a.expand(b, -1, -1), u[:, lo:hi])
+        t = act(s.view(b, c1_ - c0, wp, k8)).permute(0, 3, 1, 2)  # (B, 8, rows, Wp), channels-last
         t, lo = _conv_rows(t, c0, r0 - 2, r1 + 2, hp, w.head[0])
         t, lo = _conv_rows(act(t), lo, r0 - 1, r1 + 1, hp, w.head[1])
         t, _ = _conv_rows(act(t), lo, r0, r1, hp, w.head[2])
