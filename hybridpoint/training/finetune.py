@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 
 import cv2
@@ -61,8 +60,7 @@ from ..geometry.mapping import fisheye_to_perspective, perspective_to_fisheye
 from ..geometry.warp import down_coords, up_coords, upsample
 from ..io import InputError
 from ..models.aliked.model import HybridAliked, InferenceConfig, published_weights
-from ..models.aliked.net import AlikedNet, detect, fold_batch_norm
-from ..models.aliked.strips import inference_features
+from ..models.aliked.net import AlikedNet, detect
 from ..shards import ShardSet
 from . import loop
 from .augment import JitterConfig, jitter
@@ -108,20 +106,6 @@ class FinetuneConfig:
     checkpoint_every: int = 25
     threads: int = 0
     inference: InferenceConfig = field(default_factory=InferenceConfig)
-
-
-def frozen_teacher(student: AlikedNet) -> AlikedNet:
-    """The frozen teacher of a fine-tuning run: a copy of ``student`` as inference runs it (batch
-    norms folded, channels-last, no gradients) whose ``features`` is ``strips.inference_features``
-    (on a CPU image ``strips.strip_features``): the same function as the student's ``features`` to float
-    rounding (``tests/hybridpoint/models/test_strips.py``), at inference speed; the teacher only
-    ever runs without gradients."""
-    net = fold_batch_norm(copy.deepcopy(student).eval())
-    for p in net.parameters():
-        p.requires_grad_(False)
-    net = net.to(memory_format=torch.channels_last)
-    net.features = partial(inference_features, net)  # an instance attribute: shadows the method for this copy
-    return net
 
 
 def _load_init(net, cfg: FinetuneConfig) -> str:
@@ -280,7 +264,9 @@ class FinetuneObjective(loop.Objective):
             raise InputError("finetune: the shard sets have no samples")
         student = AlikedNet(cfg.variant)
         self.init = _load_init(student, cfg)
-        self.teacher = frozen_teacher(student)
+        self.teacher = copy.deepcopy(student).eval()
+        for p in self.teacher.parameters():
+            p.requires_grad_(False)
         student.eval()  # batch norm keeps the pretrained running statistics
         for name in cfg.frozen:
             if not hasattr(student, name):

@@ -18,7 +18,7 @@ from hybridpoint.models import HybridPoint
 from hybridpoint.models.aliked.model import InferenceConfig
 from hybridpoint.models.aliked.net import AlikedNet
 from hybridpoint.shards import ShardSet, generate_set
-from hybridpoint.training.finetune import FinetuneConfig, finetune, frozen_teacher, step_loss
+from hybridpoint.training.finetune import FinetuneConfig, finetune, step_loss
 
 spec = importlib.util.spec_from_file_location(
     "_eval_sets", __import__("pathlib").Path(__file__).parent / "eval" / "test_evaluate.py"
@@ -97,9 +97,8 @@ def test_gradients_reach_trainable_modules_only(tiny):
 
 
 def test_step_loss_on_feature_fields_equals_dense_maps(tiny):
-    """step_loss reads the feature map through AlikedNet.features' field (the frozen teacher's
-    through strip_features, as finetune builds it); run on dense maps (features replaced by dense,
-    the map built at every pixel, the teacher unfolded) the loss, its parts and every
+    """step_loss reads the feature map through AlikedNet.features' field; run on dense maps
+    (features replaced by dense, the map built at every pixel) the loss, its parts and every
     gradient are the same to float rounding: the fast path changes the arithmetic, not the recipe."""
     s = ShardSet(tiny[0], kind="hybrid").sample(0)
     cfg = cfg_for(tiny, photometric=False, teacher_views=True, desc_keep_weight=1.0, fisheye_keep_weight=1.0)
@@ -114,8 +113,6 @@ def test_step_loss_on_feature_fields_equals_dense_maps(tiny):
                 p.add_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(3)))
         if dense:
             net.features, teacher.features = net.dense, teacher.dense
-        else:  # as finetune runs it: the teacher folded, its features strip by strip (models/aliked/strips.py)
-            teacher = frozen_teacher(teacher)
         loss, part = step_loss(net, teacher, s, cfg, np.random.default_rng(0))
         loss.backward()
         grads.append({k: p.grad.clone() for k, p in net.named_parameters() if p.grad is not None})

@@ -38,7 +38,8 @@ to float rounding either way (a test runs both).
 
 It needs the inference copy of the network (``fold_batch_norm``: no batch norm left) and
 a gray image, and runs without gradients: ``HybridAliked.extract`` runs it on the CPU (under
-``inference_mode``), and fine-tuning's frozen teacher (``training.finetune.frozen_teacher``).
+``inference_mode``). (Fine-tuning's frozen teacher through it took the same s/step as through
+``features``, bench/finetune_step.py: the student's backward pass dominates the step.)
 """
 
 from __future__ import annotations
@@ -51,7 +52,9 @@ import torch.nn.functional as F
 
 from .net import AlikedNet, FeatureField, _pad32
 
-ROWS = 32  # full-resolution image rows per strip (a multiple of 8: whole rows after the two pools)
+ROWS = 32  # full-resolution image rows per strip and torch thread, up to MAX_ROWS (multiples of 8: whole
+# rows after the two pools); more threads need taller strips to share a strip's convolutions well
+MAX_ROWS = 256
 ALPHA, SCALE = 1.6732632423543772848170429916717, 1.0507009873554804934193349852946  # torch's SELU
 
 _CL = torch.channels_last
@@ -184,15 +187,18 @@ class Workspace:
 def strip_features(
     net: AlikedNet,
     image: torch.Tensor,
-    rows: int = ROWS,
+    rows: int | None = None,
     compiled: bool = True,
     workspace: Workspace | None = None,
 ) -> tuple[FeatureField, torch.Tensor]:
     """``net.features(image)`` for a gray ``image`` (B, 1, H, W) in [0, 1], ``net`` the inference
-    copy (batch norms folded), strip by strip (module docstring); ``compiled`` False: torch's
-    SELU; ``workspace``: buffers to reuse (the result is valid until its next use), None: new ones."""
+    copy (batch norms folded), strip by strip (module docstring) of ``rows`` rows (None:
+    ``ROWS`` per torch thread, at most ``MAX_ROWS``); ``compiled`` False: torch's SELU;
+    ``workspace``: buffers to reuse (the result is valid until its next use), None: new ones."""
     if image.ndim != 4 or image.shape[1] != 1:
         raise ValueError(f"strip_features: a gray image (B, 1, H, W), got {tuple(image.shape)}")
+    if rows is None:
+        rows = min(ROWS * max(torch.get_num_threads(), 1), MAX_ROWS)
     if rows < 8 or rows % 8:
         raise ValueError(f"strip_features: rows must be a multiple of 8, got {rows}")
     w = _weights(net)
