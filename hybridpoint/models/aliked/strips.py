@@ -141,6 +141,7 @@ class _Weights:
         self.r2, self.rb2 = b2.conv2.weight, b2.conv2.bias
         self.rd, self.rbd = b2.downsample.weight, b2.downsample.bias
         self.lift1, self.lift2 = net.conv1.weight, net.conv2.weight  # 1x1, no bias
+        self.lift3, self.lift4 = net.conv3.weight, net.conv4.weight
         first = net.score_head[0].weight  # (8, dim, 1, 1): the concatenation's channel blocks in order
         c = net.conv1.out_channels
         self.first = [_cl(first[:, j * c : (j + 1) * c]) for j in range(4)]
@@ -243,7 +244,8 @@ def strip_features(
     # C. blocks 3 and 4 as features runs them
     x3 = net.block3(x2p)
     x4 = net.block4(net.pool4(x3))
-    p3, p4 = net.gate(net.conv3(x3)), net.gate(net.conv4(x4))
+    # channels-last parts: grid_sample (the descriptors' reads) is 4x faster on them than on planes
+    p3, p4 = act(_conv(_cl(x3), w.lift3)), act(_conv(_cl(x4), w.lift4))
     ups = []  # each coarse share upsampled along the columns: (B, h_j, Wp * 8), and its row weights
     for e in (s2, F.conv2d(p3, w.first[2]), F.conv2d(p4, w.first[3])):
         e = F.interpolate(e, size=(e.shape[2], wp), mode="bilinear", align_corners=True)
