@@ -16,8 +16,8 @@ issue's; 0: the fisheye's size), both from bench/match.py's ``make_inputs``. For
   (``tests/hybridpoint/models/test_extractor.py``);
 - ``network``: the network alone as extract runs it (``strips.inference_features`` on the
   inference copy: batch norms folded, channels-last, on a CPU ``strips.strip_features``, the
-  full and half resolution layers strip by strip in a reused workspace, SELU compiled by
-  ``torch.compile`` where it builds) at the fisheye's scaled size; ``features`` the same
+  full and half resolution layers strip by strip in a reused workspace, SELU by
+  ``fastselu``'s C loop where a C compiler builds it) at the fisheye's scaled size; ``features`` the same
   copy through ``AlikedNet.features`` (the fast path before the strips); ``dense`` the
   reference's. FLOPs: ``AlikedNet.features``' as ``torch.utils.flop_counter`` counts them
   (multiply-adds count 2; the strips compute the same function, plus the few halo rows they
@@ -28,7 +28,7 @@ issue's; 0: the fisheye's size), both from bench/match.py's ``make_inputs``. For
 
 The machine's rate: a 2048x2048 float32 matmul at the same thread count, 2 n^3 / t. The
 network's share = (FLOPs / network time) / matmul rate. ``HYBRIDPOINT_COMPILE=0`` times the
-strips with torch's SELU instead of the compiled one. The RATIO lines, at one thread for
+strips with torch's SELU instead of the C loop. The RATIO lines, at one thread for
 the fisheye image of ``--ratio-size`` px: that share (goal: 0.40); the pair (fisheye +
 perspective) time over SIFT's on the same images (goal: 8); and the reference's pair time
 over ours (the speed-up of the fast path).
@@ -61,7 +61,7 @@ from match import make_inputs  # bench/match.py: the real-scene pair, rendered a
 
 from hybridpoint.geometry.warp import upsample
 from hybridpoint.models import HybridPoint
-from hybridpoint.models.aliked import strips
+from hybridpoint.models.aliked import fastselu, strips
 
 MATMUL_N = 2048
 
@@ -164,8 +164,8 @@ def main(argv=None) -> int:
     gflop_dense = {n: flops(model.net.dense, (round(n * s), round(n * s))) / 1e9 for n in sizes}
     psize = f"{a.perspective_size} px" if a.perspective_size else "the fisheye's size"
     t = time.perf_counter()
-    kernel = strips._compiled_selu()  # built once per process (torch.compile), on first use
-    selu = f"compiled by torch.compile in {time.perf_counter() - t:.1f} s" if kernel else "torch's (not compiled)"
+    kernel = fastselu.kernel()  # built on first use (cached), loaded once per process
+    selu = f"fastselu's C loop (ready in {time.perf_counter() - t:.2f} s)" if kernel else "torch's (no C compiler)"
     print(
         f"shipped model: {model.config.variant}, fisheye_scale {s:g}; images from data/cubemaps/{a.location}; "
         f"perspective images {psize}; SELU {selu}"

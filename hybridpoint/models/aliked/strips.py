@@ -29,12 +29,11 @@ D. The score head per strip, with three rows of halo for its three 3x3 convoluti
    ``align_corners=True``: ``F.interpolate``'s source rows and weights, in two separable
    passes: along the columns once per map, along the rows per strip), SELU, the head.
 
-SELU (``selu_``) is the exp form, scale * (x if x > 0 else alpha * (exp(x) - 1)), made one
-kernel by ``torch.compile`` where that works (it needs a C++ compiler): torch's own SELU
-kernel evaluates expm1 for every vector holding a negative value, at twice exp's cost,
-and SELU is most of what these layers do besides convolving. Where ``torch.compile`` is
-not available (or ``HYBRIDPOINT_COMPILE=0``), torch's SELU runs; the outputs are the same
-to float rounding either way (a test runs both).
+SELU (``selu_``) runs ``fastselu``'s C loop (built on first use with the system's C
+compiler): torch's own SELU kernel evaluates expm1 for every vector holding a negative
+value, 3.5x the loop's time, and SELU is most of what these layers do besides convolving.
+Where no C compiler works (or ``HYBRIDPOINT_COMPILE=0``), torch's SELU runs; the outputs are
+the same to float rounding either way (a test runs both).
 
 It needs the inference copy of the network (``fold_batch_norm``: no batch norm left) and
 a gray image, and runs without gradients: ``HybridAliked.extract`` runs it on the CPU (under
@@ -44,60 +43,28 @@ a gray image, and runs without gradients: ``HybridAliked.extract`` runs it on th
 
 from __future__ import annotations
 
-import os
-import warnings
-
 import torch
 import torch.nn.functional as F
 
+from . import fastselu
 from .net import AlikedNet, FeatureField, _pad32
 
 ROWS = 32  # full-resolution image rows per strip and torch thread, up to MAX_ROWS (multiples of 8: whole
 # rows after the two pools); more threads need taller strips to share a strip's convolutions well
 MAX_ROWS = 256
-ALPHA, SCALE = 1.6732632423543772848170429916717, 1.0507009873554804934193349852946  # torch's SELU
 
 _CL = torch.channels_last
 _MKLDNN = torch.backends.mkldnn.is_available()
-_selu_kernel = None  # None: not tried yet; False: torch's SELU
-
-
-def _selu_exp_(x: torch.Tensor) -> None:
-    x.copy_(torch.where(x > 0, x * SCALE, torch.exp(x) * (ALPHA * SCALE) - ALPHA * SCALE))
-
-
-def _compiled_selu():
-    """The compiled in-place SELU kernel, or False where torch.compile cannot make one here."""
-    global _selu_kernel
-    if _selu_kernel is None:
-        _selu_kernel = False
-        if os.environ.get("HYBRIDPOINT_COMPILE", "1") != "0":
-            try:
-                kernel = torch.compile(_selu_exp_, dynamic=True, fullgraph=True)
-                probe = torch.linspace(-20, 5, 1001)
-                want = F.selu(probe)
-                kernel(probe)
-                if torch.allclose(probe, want, rtol=0, atol=1e-6):
-                    _selu_kernel = kernel
-            except Exception as e:  # no compiler, an unsupported platform: torch's kernel, said once
-                warnings.warn(
-                    f"hybridpoint: torch.compile cannot build the SELU kernel here ({type(e).__name__}); "
-                    "extraction runs torch's SELU (same outputs, slower)",
-                    stacklevel=3,
-                )
-    return _selu_kernel
 
 
 def selu_(x: torch.Tensor, compiled: bool = True) -> torch.Tensor:
-    """SELU in place on a dense (contiguous or channels-last) tensor; returns it."""
-    kernel = _compiled_selu() if compiled else False
-    if not kernel:
-        return torch.selu_(x)
-    if x.is_contiguous():
-        kernel(x.view(-1))
-    else:  # channels-last: (B, H, W, C) in memory
-        kernel(x.permute(0, 2, 3, 1).reshape(-1))
-    return x
+    """SELU in place on a dense (contiguous or channels-last) float32 tensor; returns it. By
+    ``fastselu``'s C loop where it builds (``compiled``), else torch's kernel."""
+    if compiled:
+        flat = x.view(-1) if x.is_contiguous() else x.permute(0, 2, 3, 1).reshape(-1)  # channels-last: a view
+        if fastselu.selu_flat_(flat):
+            return x
+    return torch.selu_(x)
 
 
 def _take(src: torch.Tensor, src_lo: int, lo: int, hi: int, n: int) -> torch.Tensor:
@@ -194,7 +161,8 @@ def strip_features(
 ) -> tuple[FeatureField, torch.Tensor]:
     """``net.features(image)`` for a gray ``image`` (B, 1, H, W) in [0, 1], ``net`` the inference
     copy (batch norms folded), strip by strip (module docstring) of ``rows`` rows (None:
-    ``ROWS`` per torch thread, at most ``MAX_ROWS``); ``compiled`` False: torch's SELU;
+    ``ROWS`` per torch thread, at most ``MAX_ROWS``); ``compiled`` False: torch's SELU, not
+    ``fastselu``'s;
     ``workspace``: buffers to reuse (the result is valid until its next use), None: new ones."""
     if image.ndim != 4 or image.shape[1] != 1:
         raise ValueError(f"strip_features: a gray image (B, 1, H, W), got {tuple(image.shape)}")

@@ -1,7 +1,7 @@
 """strip_features (the CPU inference form of AlikedNet.features, models/aliked/strips.py)
 against AlikedNet.features and dense on the unfolded network: the same score map and
 feature field on padded and unpadded sizes, a batch, strip heights that do and do not
-divide the image; the compiled SELU against torch's; the row interpolation against
+divide the image; fastselu's C SELU against torch's; the row interpolation against
 F.interpolate; reused workspaces."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from hybridpoint.models import HybridPoint
-from hybridpoint.models.aliked import strips
+from hybridpoint.models.aliked import fastselu, strips
 from hybridpoint.models.aliked.net import fold_batch_norm
 
 from .test_aliked import scene
@@ -52,23 +52,43 @@ def test_strips_equal_features_and_dense(nets, size, batch, rows):
         torch.testing.assert_close(a, b, atol=2e-5, rtol=1e-5)
 
 
-def test_compiled_selu_equals_torch_and_both_paths_agree(nets):
-    """The SELU kernel (torch.compile where it builds, else torch's) against F.selu on values
-    from far negative to positive; strip_features with either SELU gives the same maps."""
-    x = torch.linspace(-30, 8, 4001)
+def test_fast_selu_equals_torch_and_both_paths_agree(nets):
+    """fastselu's C loop against F.selu from far below exp's range to far above, NaN and the
+    infinities included, in 1-D and channels-last tensors (where a C compiler builds it; the
+    test then says which ran); strip_features with it and with torch's SELU: the same maps."""
+    x = torch.cat([torch.linspace(-200, 30, 200001), torch.tensor([float("nan"), float("inf"), -float("inf"), -87.5])])
     y = x.clone()
-    strips.selu_(y)
-    torch.testing.assert_close(y, F.selu(x), atol=1e-6, rtol=1e-6)
-    cl = torch.randn(2, 8, 5, 7).contiguous(memory_format=torch.channels_last)
+    built = fastselu.selu_flat_(y)
+    if not built:
+        pytest.skip("no C compiler builds fastselu here: torch's SELU runs")
+    torch.testing.assert_close(y, F.selu(x), atol=2e-7, rtol=2e-7, equal_nan=True)
+    cl = torch.randn(2, 8, 5, 7, generator=torch.Generator().manual_seed(0)).contiguous(
+        memory_format=torch.channels_last
+    )
     want = F.selu(cl)
     assert strips.selu_(cl) is cl
-    torch.testing.assert_close(cl, want, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(cl, want, atol=2e-7, rtol=2e-7)
     _, inf = nets
     x = _image((80, 96))
     f1, s1 = strips.strip_features(inf, x, compiled=True)
     f2, s2 = strips.strip_features(inf, x, compiled=False)
     torch.testing.assert_close(s1, s2, atol=1e-6, rtol=0)
     torch.testing.assert_close(f1.dense(), f2.dense(), atol=1e-6, rtol=0)
+
+
+def test_fast_selu_off_and_without_a_compiler(monkeypatch, tmp_path):
+    """HYBRIDPOINT_COMPILE=0, or a compiler that fails, leave torch's SELU (kernel() None)."""
+    monkeypatch.setattr(fastselu, "_kernel", None)
+    monkeypatch.setenv("HYBRIDPOINT_COMPILE", "0")
+    assert fastselu.kernel() is None and not fastselu.selu_flat_(torch.zeros(4))
+    monkeypatch.setattr(fastselu, "_kernel", None)
+    monkeypatch.setenv("HYBRIDPOINT_COMPILE", "1")
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    assert fastselu.kernel() is None
+    y = torch.linspace(-3, 3, 7)
+    assert strips.selu_(y.clone()).equal(torch.selu(y))
+    monkeypatch.setattr(fastselu, "_kernel", None)  # the next user builds (or loads) it again
 
 
 @pytest.mark.parametrize("h_in, h_out", [(23, 736), (92, 736), (368, 736), (5, 64), (1, 32)])

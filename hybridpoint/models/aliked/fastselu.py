@@ -1,0 +1,134 @@
+"""SELU in place on float32 CPU memory, as one small C loop built on first use.
+
+Why: SELU is most of what ALIKED's full-resolution layers do besides convolving, and torch's
+CPU kernel for it evaluates expm1 (SLEEF's, 2.4 ns per element on the development machine)
+for every vector holding a negative value. This loop computes
+scale * (x if x > 0 else alpha * (exp(x) - 1)) with Cephes' single-precision exp (a degree-5
+polynomial after the reduction x = n ln 2 + r, |r| <= ln 2 / 2; within 2 ulp of exp), written
+without branches so that the compiler vectorises it for the machine it runs on; NaN stays
+NaN. Within 2e-7 of torch's SELU (``tests/hybridpoint/models/test_strips.py``).
+
+Built with the system's C compiler (``$CC``, else ``cc``; ``-O3 -march=native
+-fno-trapping-math``, which lets it vectorise the selects; no fast-math: the rounding trick
+needs IEEE arithmetic) into the user cache
+(``$XDG_CACHE_HOME/hybridpoint`` or ``~/.cache/hybridpoint``), under a name hashed from the
+source, the compiler's version and the CPU's flags, written to a temporary name and renamed;
+loaded with ctypes (no Python headers, no build tools beyond the compiler). Where no compiler
+works, or ``HYBRIDPOINT_COMPILE=0``, ``kernel()`` is None and callers use torch's SELU (the
+same values to rounding). The loop runs on one thread (split between two threads it was no
+faster on the development machine).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shlex
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+
+ALPHA, SCALE = 1.6732632423543772848170429916717, 1.0507009873554804934193349852946  # torch's SELU
+
+SOURCE = r"""
+#include <stdint.h>
+#include <string.h>
+
+void selu_inplace(float *x, int64_t n) {
+    const float scale = @SCALE@f, alpha_scale = @ALPHA_SCALE@f;
+    for (int64_t i = 0; i < n; i++) {
+        float v = x[i];
+        float t = v < 0.0f ? v : 0.0f;
+        t = t > -87.0f ? t : -87.0f;                 /* exp(-87) is above FLT_MIN: 2^n stays normal */
+        float fn = t * 1.44269504088896341f + 12582912.0f;  /* round(t / ln 2): 1.5 * 2^23 */
+        fn = fn - 12582912.0f;
+        float r = t - fn * 0.693359375f;             /* Cephes' two-part ln 2 */
+        r = r - fn * -2.12194440e-4f;
+        float p = 1.9875691500e-4f;
+        p = p * r + 1.3981999507e-3f;
+        p = p * r + 8.3334519073e-3f;
+        p = p * r + 4.1665795894e-2f;
+        p = p * r + 1.6666665459e-1f;
+        p = p * r + 5.0000001201e-1f;
+        float e = p * r * r + r + 1.0f;
+        int32_t bits = ((int32_t)fn + 127) << 23;   /* 2^n */
+        float two_n;
+        memcpy(&two_n, &bits, sizeof two_n);
+        e = e * two_n;
+        float neg = e * alpha_scale - alpha_scale;
+        x[i] = v > 0.0f ? v * scale : (v <= 0.0f ? neg : v);  /* NaN stays NaN */
+    }
+}
+""".replace("@SCALE@", f"{SCALE:.9e}").replace("@ALPHA_SCALE@", f"{ALPHA * SCALE:.9e}")
+
+FLAGS = ("-O3", "-march=native", "-fno-trapping-math", "-fPIC", "-shared")
+_lock = threading.Lock()
+_kernel = None  # None: not tried yet; False: not available here
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "hybridpoint"
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _build() -> ctypes.CDLL:
+    cc = shlex.split(os.environ.get("CC", "cc"))
+    version = subprocess.run([*cc, "--version"], capture_output=True, text=True, timeout=30, check=True).stdout
+    key = "\0".join([SOURCE, *FLAGS, version, _cpu_flags(), platform.machine()])
+    lib = _cache_dir() / f"selu-{hashlib.sha256(key.encode()).hexdigest()[:16]}.so"
+    if not lib.is_file():
+        lib.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+            src, out = Path(tmp) / "selu.c", Path(tmp) / "selu.so"
+            src.write_text(SOURCE)
+            subprocess.run([*cc, *FLAGS, "-o", str(out), str(src)], capture_output=True, timeout=120, check=True)
+            os.replace(out, lib)  # complete or absent: another process may be building the same name
+    dll = ctypes.CDLL(str(lib))
+    dll.selu_inplace.argtypes = [ctypes.c_void_p, ctypes.c_int64]
+    dll.selu_inplace.restype = None
+    return dll
+
+
+def kernel():
+    """The loaded C function ``selu_inplace(float *, int64)``, or None where it cannot be built."""
+    global _kernel
+    if _kernel is None:
+        with _lock:
+            if _kernel is None:
+                _kernel = False
+                if os.environ.get("HYBRIDPOINT_COMPILE", "1") != "0":
+                    try:
+                        fn = _build().selu_inplace
+                        probe = torch.linspace(-100, 10, 4097)
+                        want = torch.selu(probe)
+                        fn(probe.data_ptr(), probe.numel())
+                        if torch.allclose(probe, want, rtol=1e-6, atol=1e-6):
+                            _kernel = fn
+                    except (OSError, subprocess.SubprocessError, AttributeError):
+                        pass  # no compiler, or not a platform it builds for: torch's SELU
+    return _kernel or None
+
+
+def selu_flat_(x: torch.Tensor) -> bool:
+    """SELU in place on a contiguous float32 CPU tensor by the C loop (one thread); False (nothing
+    done) where the loop is not available or the tensor is not such a tensor."""
+    fn = kernel()
+    if fn is None or x.dtype != torch.float32 or x.device.type != "cpu" or not x.is_contiguous():
+        return False
+    fn(x.data_ptr(), x.numel())
+    return True
