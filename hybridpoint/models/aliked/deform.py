@@ -69,10 +69,12 @@ def deform_conv2d(
     px = base_x + off[:, :, :, 1]
     # one ring of zeros around the input keeps grid_sample's normalisation well defined
     # for 1-pixel inputs; taps outside it read zeros (padding_mode="zeros"), as in torchvision
-    x = F.pad(input, (1, 1, 1, 1)).reshape(b * og, c // og, h + 2, w + 2)
     gx = (px + 1.0) * (2.0 / (w + 1)) - 1.0  # align_corners=True: -1 and 1 are the edge pixel centres
     gy = (py + 1.0) * (2.0 / (h + 1)) - 1.0
     grid = torch.stack((gx, gy), dim=-1).reshape(b * og, kk * ho, wo, 2)
+    if og == 1 and groups == 1 and mask is None and input.is_contiguous(memory_format=torch.channels_last):
+        return _channels_last(input, grid, weight, bias, ho, wo)
+    x = F.pad(input, (1, 1, 1, 1)).reshape(b * og, c // og, h + 2, w + 2)
     cols = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=True)  # (B*G, C/G, kk*Ho, Wo)
     cols = cols.reshape(b, og, c // og, kk, ho, wo)
     if mask is not None:
@@ -84,3 +86,24 @@ def deform_conv2d(
     if bias is not None:
         out = out + bias.reshape(1, o, 1, 1)
     return out
+
+
+def _channels_last(input, grid, weight, bias, ho: int, wo: int) -> torch.Tensor:
+    """``deform_conv2d`` of a channels-last input (one offset group, no mask, one group): the
+    samples gathered channels-last (``grid_sample`` reads a pixel's channels together, faster
+    on a CPU than from channel planes) and contracted tap by tap with the (C, O) weights; the
+    output channels-last. The same function to float rounding
+    (``tests/hybridpoint/eval/test_learned.py``)."""
+    b, c = input.shape[:2]
+    o, _, kh, kw = weight.shape
+    x = F.pad(input, (1, 1, 1, 1)).contiguous(memory_format=torch.channels_last)
+    cols = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    cols = cols.permute(0, 2, 3, 1).reshape(b, kh * kw, ho * wo, c)  # a view where grid_sample kept the layout
+    wt = weight.permute(2, 3, 1, 0).reshape(kh * kw, c, o)
+    out = []
+    for i in range(b):
+        acc = cols[i, 0] @ wt[0] if bias is None else torch.addmm(bias, cols[i, 0], wt[0])
+        for k in range(1, kh * kw):
+            acc.addmm_(cols[i, k], wt[k])  # (Ho * Wo, O), in place: the sum of the taps
+        out.append(acc)
+    return torch.stack(out).reshape(b, ho, wo, o).permute(0, 3, 1, 2)

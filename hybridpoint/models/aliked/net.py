@@ -32,6 +32,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from ...io import InputError
 from ..postprocess import select_keypoints
+from . import fastselu
 from .deform import deform_conv2d
 
 # c1, c2, c3, c4, dim, K (SDDH patch), M (SDDH sample positions), as published
@@ -74,6 +75,16 @@ def aliked_config(d: dict | str | AlikedConfig) -> AlikedConfig:
     if unknown:
         raise InputError(f"model config: unknown keys for the aliked family: {sorted(unknown)}")
     return AlikedConfig(**d)
+
+
+def _selu(x: torch.Tensor) -> torch.Tensor:
+    """SELU of a fresh tensor: without gradients in place by ``fastselu``'s C loop where it
+    builds (3.5x torch's kernel on a CPU), else ``F.selu``."""
+    if not (torch.is_grad_enabled() and x.requires_grad) and fastselu.selu_flat_(
+        x.view(-1) if x.is_contiguous() else x
+    ):
+        return x
+    return F.selu(x)
 
 
 def _conv1x1(cin, cout):
@@ -203,7 +214,7 @@ class SDDH(nn.Module):
         else:
             feat = field.sample_rows(i, (kp[:, None] + off).reshape(-1, 2)).view(n, self.n_pos, c)
         # the 1x1 projection and the M (C x D) aggregations as two matrix products
-        feat = F.selu(feat @ self.sf_conv.weight[:, :, 0, 0].T)  # (N, M, C)
+        feat = _selu(feat @ self.sf_conv.weight[:, :, 0, 0].T)  # (N, M, C)
         desc = feat.reshape(n, self.n_pos * c) @ self.agg_weights.reshape(self.n_pos * c, -1)
         return F.normalize(desc, p=2.0, dim=1)
 
@@ -283,7 +294,7 @@ class FeatureField:
             cols = [first.permute(1, 2, 0).reshape(-1, first.shape[0]).index_select(0, idx)]
         if self.lift is not None:
             z = cols[0] @ self.lift.weight[:, :, 0, 0].T
-            cols[0] = F.selu(z if self.lift.bias is None else z + self.lift.bias)
+            cols[0] = _selu(z if self.lift.bias is None else z + self.lift.bias)
         g = torch.stack([qx * (2.0 / (wp - 1)) - 1.0, qy * (2.0 / (hp - 1)) - 1.0], dim=-1).to(self.dtype)
         g = g.view(1, -1, 1, 2)
         for part in self.parts[1:]:  # (1, c, P, 1) -> (P, c)

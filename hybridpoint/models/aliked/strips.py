@@ -23,7 +23,8 @@ A. Block 1 (two 3x3 convolutions, SELU) per strip of ``rows`` rows, with the two
 B. Block 2 (the residual block at 1/2 resolution) the same way on the pooled map, and
    from each strip its projection (kept: the field's second part), that projection's
    8 channels of the head's first layer, and its 4 x 4 pool (block 3's input).
-C. Blocks 3 and 4 and their projections as ``features`` runs them (1/8 and 1/32).
+C. Blocks 3 and 4 and their projections as ``features`` runs them (1/8 and 1/32), with the
+   same SELU as the strips.
 D. The score head per strip, with three rows of halo for its three 3x3 convolutions:
    the full-resolution share plus the coarse ones upsampled (bilinear,
    ``align_corners=True``: ``F.interpolate``'s source rows and weights, in two separable
@@ -58,11 +59,16 @@ _MKLDNN = torch.backends.mkldnn.is_available()
 
 
 def selu_(x: torch.Tensor, compiled: bool = True) -> torch.Tensor:
-    """SELU in place on a dense (contiguous or channels-last) float32 tensor; returns it. By
-    ``fastselu``'s C loop where it builds (``compiled``), else torch's kernel."""
+    """SELU in place; returns ``x``. By ``fastselu``'s C loop where it builds (``compiled``) and
+    ``x`` is a dense (contiguous or channels-last) float32 tensor, else torch's kernel."""
     if compiled:
-        flat = x.view(-1) if x.is_contiguous() else x.permute(0, 2, 3, 1).reshape(-1)  # channels-last: a view
-        if fastselu.selu_flat_(flat):
+        if x.is_contiguous():
+            flat = x.view(-1)
+        elif x.ndim == 4 and x.is_contiguous(memory_format=_CL):
+            flat = x.permute(0, 2, 3, 1).view(-1)  # (B, H, W, C) in memory: a view
+        else:
+            flat = None
+        if flat is not None and fastselu.selu_flat_(flat):
             return x
     return torch.selu_(x)
 
@@ -102,6 +108,9 @@ class _Weights:
 
     def __init__(self, net: AlikedNet):
         b1, b2 = net.block1, net.block2
+        for block in (b1, b2, net.block3, net.block4):
+            if not (isinstance(block.bn1, torch.nn.Identity) and isinstance(block.bn2, torch.nn.Identity)):
+                raise ValueError("strip_features: the network's batch norms are not folded (fold_batch_norm)")
         self.w1, self.b1 = b1.conv1.weight, b1.conv1.bias
         self.w2, self.b2 = b1.conv2.weight, b1.conv2.bias
         self.r1, self.rb1 = b2.conv1.weight, b2.conv1.bias
@@ -113,6 +122,12 @@ class _Weights:
         c = net.conv1.out_channels
         self.first = [_cl(first[:, j * c : (j + 1) * c]) for j in range(4)]
         self.head = [net.score_head[k].weight for k in (2, 4, 6)]
+
+
+def _res_block(block, x: torch.Tensor, act) -> torch.Tensor:
+    """A folded ``ResBlock`` (its batch norms Identity) with ``act`` for its SELUs."""
+    out = act(block.conv1(x))
+    return act(block.conv2(out).add_(block.downsample(x)))
 
 
 def _weights(net: AlikedNet) -> _Weights:
@@ -210,8 +225,8 @@ def strip_features(
         p2[:, :, r0:r1] = p
         s2[:, :, r0:r1] = _conv(p, w.first[1])
     # C. blocks 3 and 4 as features runs them
-    x3 = net.block3(x2p)
-    x4 = net.block4(net.pool4(x3))
+    x3 = _res_block(net.block3, x2p, act)
+    x4 = _res_block(net.block4, net.pool4(x3), act)
     # channels-last parts: grid_sample (the descriptors' reads) is 4x faster on them than on planes
     p3, p4 = act(_conv(_cl(x3), w.lift3)), act(_conv(_cl(x4), w.lift4))
     ups = []  # each coarse share upsampled along the columns: (B, h_j, Wp * 8), and its row weights

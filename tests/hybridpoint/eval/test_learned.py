@@ -143,6 +143,17 @@ def test_deform_matches_bruteforce_loop(groups, og, stride, pad, dil, masked):
     )
 
 
+@pytest.mark.parametrize("stride,pad,dil", [(1, 1, 1), (2, 0, 1), (1, 2, 2)])
+def test_deform_channels_last_matches_bruteforce_loop(stride, pad, dil):
+    """The channels-last path (one offset group, no mask: ALIKED's inference copy) against the
+    definition; its output is channels-last."""
+    case = _random_case(3, stride=stride, pad=pad, dil=dil, masked=False)
+    inp = case[0].contiguous(memory_format=torch.channels_last)
+    got = deform_conv2d(inp, *case[1:4], stride=case[4], padding=case[5], dilation=case[6])
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got, _deform_loop(*case), rtol=1e-9, atol=1e-9)
+
+
 def test_deform_matches_real_torchvision():
     from hybridpoint.eval.learned import real_torchvision
 

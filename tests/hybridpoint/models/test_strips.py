@@ -68,6 +68,10 @@ def test_fast_selu_equals_torch_and_both_paths_agree(nets):
     want = F.selu(cl)
     assert strips.selu_(cl) is cl
     torch.testing.assert_close(cl, want, atol=2e-7, rtol=2e-7)
+    odd = torch.randn(3, 4, 5, 6).permute(0, 2, 1, 3)  # neither layout: torch's SELU, in place all the same
+    want = F.selu(odd)
+    assert strips.selu_(odd) is odd
+    torch.testing.assert_close(odd, want, atol=2e-7, rtol=2e-7)
     _, inf = nets
     x = _image((80, 96))
     f1, s1 = strips.strip_features(inf, x, compiled=True)
