@@ -124,6 +124,16 @@ def kernel():
     return _kernel or None
 
 
+def selu_dense_(x: torch.Tensor) -> bool:
+    """``selu_flat_`` of a contiguous or channels-last tensor (its memory as one run); False
+    (nothing done) for any other layout."""
+    if x.is_contiguous():
+        return selu_flat_(x.view(-1))
+    if x.ndim == 4 and x.is_contiguous(memory_format=torch.channels_last):
+        return selu_flat_(x.permute(0, 2, 3, 1).view(-1))  # (B, H, W, C) in memory: a view
+    return False
+
+
 def selu_flat_(x: torch.Tensor) -> bool:
     """SELU in place on a contiguous float32 CPU tensor by the C loop (one thread); False (nothing
     done) where the loop is not available or the tensor is not such a tensor."""

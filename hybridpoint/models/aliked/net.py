@@ -77,14 +77,52 @@ def aliked_config(d: dict | str | AlikedConfig) -> AlikedConfig:
     return AlikedConfig(**d)
 
 
-def _selu(x: torch.Tensor) -> torch.Tensor:
-    """SELU of a fresh tensor: without gradients in place by ``fastselu``'s C loop where it
-    builds (3.5x torch's kernel on a CPU), else ``F.selu``."""
-    if not (torch.is_grad_enabled() and x.requires_grad) and fastselu.selu_flat_(
-        x.view(-1) if x.is_contiguous() else x
-    ):
-        return x
-    return F.selu(x)
+def _exporting() -> bool:
+    return (
+        torch.jit.is_tracing()
+        or torch.jit.is_scripting()
+        or torch.compiler.is_compiling()
+        or (torch.onnx.is_in_onnx_export())
+    )
+
+
+class _FastSelu(torch.autograd.Function):
+    """SELU by ``fastselu``'s C loop; its gradient is torch's own SELU backward (``elu_backward``
+    from the result, what autograd runs for ``selu_``)."""
+
+    @staticmethod
+    def forward(ctx, x):
+        y = x.clone()
+        if not fastselu.selu_dense_(y):
+            y = F.selu(x)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad):
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.elu_backward(grad, fastselu.ALPHA, fastselu.SCALE, 1.0, True, y)
+
+
+def _selu(x: torch.Tensor, inplace: bool = False) -> torch.Tensor:
+    """SELU on a CPU float32 tensor by ``fastselu``'s C loop where it builds (3.5x torch's
+    kernel): without gradients in place if ``inplace``, with them through ``_FastSelu``;
+    ``F.selu`` otherwise, and while tracing or exporting."""
+    if x.dtype != torch.float32 or x.device.type != "cpu" or fastselu.kernel() is None or _exporting():
+        return F.selu(x, inplace=inplace)
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _FastSelu.apply(x)
+    if not inplace:
+        x = x.clone()
+    return x if fastselu.selu_dense_(x) else F.selu(x, inplace=True)
+
+
+class Selu(nn.Module):
+    """``nn.SELU(inplace=True)`` (the network's gate) by ``_selu``: the same function to
+    rounding, several times faster on a CPU (``tests/hybridpoint/models/test_strips.py``)."""
+
+    def forward(self, x):
+        return _selu(x, inplace=True)
 
 
 def _conv1x1(cin, cout):
@@ -214,7 +252,7 @@ class SDDH(nn.Module):
         else:
             feat = field.sample_rows(i, (kp[:, None] + off).reshape(-1, 2)).view(n, self.n_pos, c)
         # the 1x1 projection and the M (C x D) aggregations as two matrix products
-        feat = _selu(feat @ self.sf_conv.weight[:, :, 0, 0].T)  # (N, M, C)
+        feat = _selu(feat @ self.sf_conv.weight[:, :, 0, 0].T, inplace=True)  # (N, M, C)
         desc = feat.reshape(n, self.n_pos * c) @ self.agg_weights.reshape(self.n_pos * c, -1)
         return F.normalize(desc, p=2.0, dim=1)
 
@@ -294,7 +332,7 @@ class FeatureField:
             cols = [first.permute(1, 2, 0).reshape(-1, first.shape[0]).index_select(0, idx)]
         if self.lift is not None:
             z = cols[0] @ self.lift.weight[:, :, 0, 0].T
-            cols[0] = _selu(z if self.lift.bias is None else z + self.lift.bias)
+            cols[0] = _selu(z if self.lift.bias is None else z + self.lift.bias, inplace=True)
         g = torch.stack([qx * (2.0 / (wp - 1)) - 1.0, qy * (2.0 / (hp - 1)) - 1.0], dim=-1).to(self.dtype)
         g = g.view(1, -1, 1, 2)
         for part in self.parts[1:]:  # (1, c, P, 1) -> (P, c)
@@ -340,7 +378,7 @@ class AlikedNet(nn.Module):
         c1, c2, c3, c4, dim, k, m = VARIANTS[self.config.variant]
         self.pool2 = nn.AvgPool2d(kernel_size=2, stride=2)
         self.pool4 = nn.AvgPool2d(kernel_size=4, stride=4)
-        self.gate = nn.SELU(inplace=True)
+        self.gate = Selu()
         self.block1 = ConvBlock(3, c1, self.gate)
         self.block2 = ResBlock(c1, c2, self.gate, deformable=False)
         self.block3 = ResBlock(c2, c3, self.gate, deformable=True)

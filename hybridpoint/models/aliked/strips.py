@@ -61,15 +61,8 @@ _MKLDNN = torch.backends.mkldnn.is_available()
 def selu_(x: torch.Tensor, compiled: bool = True) -> torch.Tensor:
     """SELU in place; returns ``x``. By ``fastselu``'s C loop where it builds (``compiled``) and
     ``x`` is a dense (contiguous or channels-last) float32 tensor, else torch's kernel."""
-    if compiled:
-        if x.is_contiguous():
-            flat = x.view(-1)
-        elif x.ndim == 4 and x.is_contiguous(memory_format=_CL):
-            flat = x.permute(0, 2, 3, 1).view(-1)  # (B, H, W, C) in memory: a view
-        else:
-            flat = None
-        if flat is not None and fastselu.selu_flat_(flat):
-            return x
+    if compiled and fastselu.selu_dense_(x):
+        return x
     return torch.selu_(x)
 
 

@@ -142,3 +142,28 @@ def test_extract_runs_the_strips(monkeypatch):
     b = model.extract(img, max_keypoints=100, fisheye=True)
     assert len(calls) == 2 and calls[0] is calls[1] is not None
     assert len(a["keypoints"]) > 20 and len(b["keypoints"]) > 20
+
+
+def test_network_gate_values_and_gradients_equal_torch_selu():
+    """AlikedNet's gate (net.Selu: fastselu's loop, torch's SELU backward) against F.selu: values
+    in place without gradients, values and input gradients with them, NCHW and channels-last."""
+    from hybridpoint.models.aliked.net import Selu
+
+    if fastselu.kernel() is None:
+        pytest.skip("no C compiler builds fastselu here: the gate is torch's SELU")
+    g = torch.Generator().manual_seed(5)
+    for fmt in (torch.contiguous_format, torch.channels_last):
+        x = (3 * torch.randn(2, 6, 9, 11, generator=g)).contiguous(memory_format=fmt)
+        gate = Selu()
+        with torch.no_grad():
+            y = x.clone()
+            assert gate(y) is y
+            torch.testing.assert_close(y, F.selu(x), atol=2e-7, rtol=2e-7)
+        a = x.clone().requires_grad_(True)
+        b = x.clone().requires_grad_(True)
+        ya, yb = gate(a * 1.0), F.selu(b * 1.0)
+        w = torch.randn(ya.shape, generator=g)
+        (ya * w).sum().backward()
+        (yb * w).sum().backward()
+        torch.testing.assert_close(ya, yb, atol=2e-7, rtol=2e-7)
+        torch.testing.assert_close(a.grad, b.grad, atol=1e-6, rtol=1e-6)
