@@ -21,6 +21,7 @@ faster on the development machine).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import os
@@ -122,6 +123,19 @@ def kernel():
                     except (OSError, subprocess.SubprocessError, AttributeError):
                         pass  # no compiler, or not a platform it builds for: torch's SELU
     return _kernel or None
+
+
+@contextlib.contextmanager
+def disabled():
+    """Within the block every SELU of the package is torch's (``kernel()`` None), as with
+    ``HYBRIDPOINT_COMPILE=0``: for timing the way it ran before, and for checks."""
+    global _kernel
+    saved = kernel() or False
+    _kernel = False
+    try:
+        yield
+    finally:
+        _kernel = saved
 
 
 def selu_dense_(x: torch.Tensor) -> bool:
