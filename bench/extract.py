@@ -167,7 +167,9 @@ def main(argv=None) -> int:
             images[n] = (gray(str(fe)), fixed if fixed is not None else gray(str(pe)))
     ref_model = reference_model(model)
     net = model._inference_net()  # what extract runs
-    gflop = {n: flops(net.features, (round(n * s), round(n * s))) / 1e9 for n in sizes}
+    # the function's count: AlikedNet.features of the network as loaded (contiguous tensors; on the
+    # channels-last copy the deformable convolutions sum their taps in place, which the counter skips)
+    gflop = {n: flops(model.net.features, (round(n * s), round(n * s))) / 1e9 for n in sizes}
     gflop_dense = {n: flops(model.net.dense, (round(n * s), round(n * s))) / 1e9 for n in sizes}
     psize = f"{a.perspective_size} px" if a.perspective_size else "the fisheye's size"
     t = time.perf_counter()
