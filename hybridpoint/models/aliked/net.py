@@ -78,12 +78,9 @@ def aliked_config(d: dict | str | AlikedConfig) -> AlikedConfig:
 
 
 def _exporting() -> bool:
-    return (
-        torch.jit.is_tracing()
-        or torch.jit.is_scripting()
-        or torch.compiler.is_compiling()
-        or (torch.onnx.is_in_onnx_export())
-    )
+    """Tracing, scripting, compiling or exporting: the C loop is opaque to all of them."""
+    jit = torch.jit.is_tracing() or torch.jit.is_scripting()
+    return jit or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export()
 
 
 class _FastSelu(torch.autograd.Function):

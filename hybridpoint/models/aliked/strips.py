@@ -97,7 +97,8 @@ def _cl(t: torch.Tensor) -> torch.Tensor:
 
 
 class _Weights:
-    """The inference network's weights in the forms the strips use (made once per network)."""
+    """The inference network's weights in the forms the strips use (made per call: a few tiny
+    copies, so that weights changed in place are seen)."""
 
     def __init__(self, net: AlikedNet):
         b1, b2 = net.block1, net.block2
@@ -121,13 +122,6 @@ def _res_block(block, x: torch.Tensor, act) -> torch.Tensor:
     """A folded ``ResBlock`` (its batch norms Identity) with ``act`` for its SELUs."""
     out = act(block.conv1(x))
     return act(block.conv2(out).add_(block.downsample(x)))
-
-
-def _weights(net: AlikedNet) -> _Weights:
-    w = net.__dict__.get("_strip_weights")  # in __dict__: not a submodule, not in the state dict
-    if w is None:
-        w = net.__dict__["_strip_weights"] = _Weights(net)
-    return w
 
 
 def _row_lerp(h_in: int, h_out: int, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -178,7 +172,7 @@ def strip_features(
         rows = min(ROWS * max(torch.get_num_threads(), 1), MAX_ROWS)
     if rows < 8 or rows % 8:
         raise ValueError(f"strip_features: rows must be a multiple of 8, got {rows}")
-    w = _weights(net)
+    w = _Weights(net)
     ws = workspace if workspace is not None else Workspace()
 
     def act(t):
