@@ -140,13 +140,10 @@ class HybridAliked(Extractor):
         return fold_batch_norm(net)
 
     def _workspace(self) -> Workspace:
-        """This thread's buffers for ``strip_features`` (each result is used before the next call)."""
-        local = self.__dict__.get("_workspaces")  # in __dict__: not a submodule, not in state_dict
-        if local is None:
-            local = self.__dict__["_workspaces"] = threading.local()
-        if not hasattr(local, "ws"):
-            local.ws = Workspace()
-        return local.ws
+        """This thread's buffers for ``strip_features`` (each result is used before the next call;
+        by thread id, so that the model still pickles and copies)."""
+        spaces = self.__dict__.setdefault("_workspaces", {})  # in __dict__: not a submodule, not in state_dict
+        return spaces.setdefault(threading.get_ident(), Workspace())
 
     def _extract_thresholds(self, imgs, flags, masks, thresholds, max_keypoints, nms_radius, border, batch_size):
         inf = self.inference

@@ -167,3 +167,19 @@ def test_network_gate_values_and_gradients_equal_torch_selu():
         (yb * w).sum().backward()
         torch.testing.assert_close(ya, yb, atol=2e-7, rtol=2e-7)
         torch.testing.assert_close(a.grad, b.grad, atol=1e-6, rtol=1e-6)
+
+
+def test_extract_threads_have_their_own_workspace():
+    """Two threads extracting different images at once with one model: each gets what a lone
+    call gives (one workspace per thread); the model then still copies."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    model = HybridPoint.load()
+    imgs = [scene((96, 128), seed=1), scene((112, 96), seed=2)] * 3
+    alone = [model.extract(im, max_keypoints=100) for im in imgs[:2]]
+    with ThreadPoolExecutor(2) as pool:
+        got = list(pool.map(lambda im: model.extract(im, max_keypoints=100), imgs))
+    for k, r in enumerate(got):
+        for key in ("keypoints", "scores", "descriptors"):
+            assert (r[key] == alone[k % 2][key]).all(), key
+    copy.deepcopy(model)
