@@ -4,9 +4,9 @@ Why: SELU is most of what ALIKED's full-resolution layers do besides convolving,
 CPU kernel for it evaluates expm1 (SLEEF's, 2.4 ns per element on the development machine)
 for every vector holding a negative value. This loop computes
 scale * (x if x > 0 else alpha * (exp(x) - 1)) with Cephes' single-precision exp (a degree-5
-polynomial after the reduction x = n ln 2 + r, |r| <= ln 2 / 2; within 2 ulp of exp), written
-without branches so that the compiler vectorises it for the machine it runs on; NaN stays
-NaN. Within 2e-7 of torch's SELU (``tests/hybridpoint/models/test_strips.py``).
+polynomial after the reduction x = n ln 2 + r, |r| <= ln 2 / 2), written without branches so
+that the compiler vectorises it for the machine it runs on; NaN stays NaN. Within 2e-7 of
+torch's SELU from -200 to 30 (``tests/hybridpoint/models/test_strips.py``).
 
 Built with the system's C compiler (``$CC``, else ``cc``; ``-O3 -march=native
 -fno-trapping-math``, which lets it vectorise the selects; no fast-math: the rounding trick
