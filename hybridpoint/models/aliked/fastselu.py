@@ -32,6 +32,7 @@ import tempfile
 import threading
 from pathlib import Path
 
+import numpy as np
 import torch
 
 ALPHA, SCALE = 1.6732632423543772848170429916717, 1.0507009873554804934193349852946  # torch's SELU
@@ -115,10 +116,11 @@ def kernel():
                 if os.environ.get("HYBRIDPOINT_COMPILE", "1") != "0":
                     try:
                         fn = _build().selu_inplace
-                        probe = torch.linspace(-100, 10, 4097)
-                        want = torch.selu(probe)
-                        fn(probe.data_ptr(), probe.numel())
-                        if torch.allclose(probe, want, rtol=1e-6, atol=1e-6):
+                        # numpy memory: the first call may come while torch traces with fake tensors
+                        probe = np.linspace(-100, 10, 4097, dtype=np.float32)
+                        want = np.where(probe > 0, SCALE * probe, ALPHA * SCALE * np.expm1(probe))
+                        fn(probe.ctypes.data, probe.size)
+                        if np.allclose(probe, want, rtol=1e-6, atol=1e-6):
                             _kernel = fn
                     except (OSError, subprocess.SubprocessError, AttributeError):
                         pass  # no compiler, or not a platform it builds for: torch's SELU
@@ -152,7 +154,9 @@ def selu_flat_(x: torch.Tensor) -> bool:
     """SELU in place on a contiguous float32 CPU tensor by the C loop (one thread); False (nothing
     done) where the loop is not available or the tensor is not such a tensor."""
     fn = kernel()
-    if fn is None or x.dtype != torch.float32 or x.device.type != "cpu" or not x.is_contiguous():
+    if fn is None or type(x) is not torch.Tensor or x.dtype != torch.float32 or x.device.type != "cpu":
+        return False  # (a tensor subclass, e.g. torch.export's fake tensors, has no memory to run on)
+    if not x.is_contiguous():
         return False
     fn(x.data_ptr(), x.numel())
     return True

@@ -77,10 +77,13 @@ def aliked_config(d: dict | str | AlikedConfig) -> AlikedConfig:
     return AlikedConfig(**d)
 
 
-def _exporting() -> bool:
-    """Tracing, scripting, compiling or exporting: the C loop is opaque to all of them."""
+def _exporting(x: torch.Tensor) -> bool:
+    """Tracing, scripting, compiling or exporting (the C loop is opaque to all of them), or a
+    tensor subclass (torch.export's fake and functional tensors have no memory to run it on)."""
     jit = torch.jit.is_tracing() or torch.jit.is_scripting()
-    return jit or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export()
+    exporting = getattr(torch.compiler, "is_exporting", lambda: False)()
+    compiling = torch.compiler.is_compiling() or exporting or torch.onnx.is_in_onnx_export()
+    return jit or compiling or type(x) is not torch.Tensor
 
 
 class _FastSelu(torch.autograd.Function):
@@ -105,7 +108,7 @@ def _selu(x: torch.Tensor, inplace: bool = False) -> torch.Tensor:
     """SELU on a CPU float32 tensor by ``fastselu``'s C loop where it builds (3.5x torch's
     kernel): without gradients in place if ``inplace``, with them through ``_FastSelu``;
     ``F.selu`` otherwise, and while tracing or exporting."""
-    if x.dtype != torch.float32 or x.device.type != "cpu" or fastselu.kernel() is None or _exporting():
+    if _exporting(x) or x.dtype != torch.float32 or x.device.type != "cpu" or fastselu.kernel() is None:
         return F.selu(x, inplace=inplace)
     if torch.is_grad_enabled() and x.requires_grad:
         return _FastSelu.apply(x)
