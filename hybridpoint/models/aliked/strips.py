@@ -137,8 +137,8 @@ def _row_lerp(h_in: int, h_out: int, device) -> tuple[torch.Tensor, torch.Tensor
 
 class Workspace:
     """Buffers for ``strip_features``' kept tensors, reused from call to call: fresh memory of
-    that size is faulted in page by page on every call (on the development machine, the
-    fisheye image's buffers at x2 of 480 px took 80 ms a call that way). What a call returns
+    that size is faulted in page by page on every call (on the development machine, a 736 x 736
+    image took 368 ms a call with new buffers and 329 ms with reused ones). What a call returns
     lives in these buffers, so it is valid until the next call with the same workspace
     (``HybridAliked.extract`` holds one per thread and uses each result before the next)."""
 
@@ -250,8 +250,7 @@ def inference_features(
 ) -> tuple[FeatureField, torch.Tensor]:
     """``net.features(image)`` without gradients for an inference copy (batch norms folded): on
     a CPU, for an ``AlikedNet`` and a gray image, ``strip_features`` (in ``workspace``'s buffers
-    where one is given: the result is valid until its next use); otherwise ``features``
-    (``AlikedNet``'s own, even where an instance attribute replaces it by this function)."""
+    where one is given: the result is valid until its next use); otherwise ``features``."""
     if not isinstance(net, AlikedNet):
         with torch.no_grad():
             return net.features(image)
