@@ -37,18 +37,21 @@ def _image(size, batch=1):
     [((96, 128), 1, 32), ((97, 130), 1, 16), ((120, 144), 2, 40), ((64, 64), 1, 8)],
 )
 def test_strips_equal_features_and_dense(nets, size, batch, rows):
-    """Against the unfolded network's dense maps (the reference) and features: score map,
-    the four field parts, the field's dense map; rows that divide the padded height or not."""
+    """Against the unfolded network's dense maps (the reference) and features, both with torch's
+    SELU: score map, the four field parts, the field's dense map; rows that divide the padded
+    height or not."""
     net, inf = nets
     x = _image(size, batch)
     with torch.no_grad():
-        fmap, score = net.dense(x)
-        field_ref, score_ref = net.features(x)
+        with fastselu.disabled():
+            fmap, score = net.dense(x)
+            field_ref, score_ref = net.features(x)
+            ref_parts = [p.clone() for p in field_ref.parts]
         field, got = strips.strip_features(inf, x, rows=rows)
     assert got.shape == score.shape and field.shape == field_ref.shape
     torch.testing.assert_close(got, score, atol=1e-5, rtol=0)
     torch.testing.assert_close(field.dense(), fmap, atol=1e-5, rtol=0)
-    for a, b in zip(field.parts, field_ref.parts):
+    for a, b in zip(field.parts, ref_parts):
         torch.testing.assert_close(a, b, atol=2e-5, rtol=1e-5)
 
 
