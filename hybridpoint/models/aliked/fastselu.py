@@ -112,7 +112,7 @@ def kernel():
     if _kernel is None:
         with _lock:
             if _kernel is None:
-                _kernel = False
+                found = False  # set only when decided: a concurrent caller waits on the lock, not falls back
                 if os.environ.get("HYBRIDPOINT_COMPILE", "1") != "0":
                     try:
                         fn = _build().selu_inplace
@@ -121,9 +121,10 @@ def kernel():
                         want = np.where(probe > 0, SCALE * probe, ALPHA * SCALE * np.expm1(probe))
                         fn(probe.ctypes.data, probe.size)
                         if np.allclose(probe, want, rtol=1e-6, atol=1e-6):
-                            _kernel = fn
+                            found = fn
                     except (OSError, subprocess.SubprocessError, AttributeError):
                         pass  # no compiler, or not a platform it builds for: torch's SELU
+                _kernel = found
     return _kernel or None
 
 

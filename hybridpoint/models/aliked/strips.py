@@ -23,15 +23,14 @@ A. Block 1 (two 3x3 convolutions, SELU) per strip of ``rows`` rows, with the two
 B. Block 2 (the residual block at 1/2 resolution) the same way on the pooled map, and
    from each strip its projection (kept: the field's second part), that projection's
    8 channels of the head's first layer, and its 4 x 4 pool (block 3's input).
-C. Blocks 3 and 4 and their projections as ``features`` runs them (1/8 and 1/32), with the
-   same SELU as the strips.
+C. Blocks 3 and 4 and their projections as ``features`` runs them (1/8 and 1/32).
 D. The score head per strip, with three rows of halo for its three 3x3 convolutions:
    the full-resolution share plus the coarse ones upsampled (bilinear,
    ``align_corners=True``: ``F.interpolate``'s source rows and weights, in two separable
    passes: along the columns once per map, along the rows per strip), SELU, the head.
 
-SELU (``selu_``) runs ``fastselu``'s C loop (built on first use with the system's C
-compiler): torch's own SELU kernel evaluates expm1 for every vector holding a negative
+SELU (the network's gate, ``net.Selu``) runs ``fastselu``'s C loop (built on first use with
+the system's C compiler): torch's own SELU kernel evaluates expm1 for every vector holding a negative
 value, 3.5x the loop's time, and SELU is most of what these layers do besides convolving.
 Where no C compiler works (or ``HYBRIDPOINT_COMPILE=0``), torch's SELU runs; the outputs are
 the same to float rounding either way (a test runs both).
@@ -47,7 +46,6 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from . import fastselu
 from .net import AlikedNet, FeatureField, _pad32
 
 ROWS = 32  # full-resolution image rows per strip and torch thread, up to MAX_ROWS (multiples of 8: whole
@@ -56,14 +54,6 @@ MAX_ROWS = 256
 
 _CL = torch.channels_last
 _MKLDNN = torch.backends.mkldnn.is_available()
-
-
-def selu_(x: torch.Tensor, compiled: bool = True) -> torch.Tensor:
-    """SELU in place; returns ``x``. By ``fastselu``'s C loop where it builds (``compiled``) and
-    ``x`` is a dense (contiguous or channels-last) float32 tensor, else torch's kernel."""
-    if compiled and fastselu.selu_dense_(x):
-        return x
-    return torch.selu_(x)
 
 
 def _take(src: torch.Tensor, src_lo: int, lo: int, hi: int, n: int) -> torch.Tensor:
@@ -118,12 +108,6 @@ class _Weights:
         self.head = [net.score_head[k].weight for k in (2, 4, 6)]
 
 
-def _res_block(block, x: torch.Tensor, act) -> torch.Tensor:
-    """A folded ``ResBlock`` (its batch norms Identity) with ``act`` for its SELUs."""
-    out = act(block.conv1(x))
-    return act(block.conv2(out).add_(block.downsample(x)))
-
-
 def _row_lerp(h_in: int, h_out: int, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``F.interpolate``'s bilinear rows (align_corners=True) from h_in to h_out rows: for each
     output row its two source rows and the second's weight (float32, as torch computes them)."""
@@ -158,14 +142,12 @@ def strip_features(
     net: AlikedNet,
     image: torch.Tensor,
     rows: int | None = None,
-    compiled: bool = True,
     workspace: Workspace | None = None,
 ) -> tuple[FeatureField, torch.Tensor]:
     """``net.features(image)`` for a gray ``image`` (B, 1, H, W) in [0, 1], ``net`` the inference
     copy (batch norms folded), strip by strip (module docstring) of ``rows`` rows (None:
-    ``ROWS`` per torch thread, at most ``MAX_ROWS``); ``compiled`` False: torch's SELU, not
-    ``fastselu``'s;
-    ``workspace``: buffers to reuse (the result is valid until its next use), None: new ones."""
+    ``ROWS`` per torch thread, at most ``MAX_ROWS``); ``workspace``: buffers to reuse (the
+    result is valid until its next use), None: new ones."""
     if image.ndim != 4 or image.shape[1] != 1:
         raise ValueError(f"strip_features: a gray image (B, 1, H, W), got {tuple(image.shape)}")
     if rows is None:
@@ -175,8 +157,7 @@ def strip_features(
     w = _Weights(net)
     ws = workspace if workspace is not None else Workspace()
 
-    def act(t):
-        return selu_(t, compiled)
+    act = net.gate  # in place, without gradients by fastselu's loop (net.Selu)
 
     img, pad, (h, wd) = _pad32(image.float())  # (B, 3, Hp, Wp): the gray image three times
     img = _cl(img)  # (one channel would be the same convolution with summed weights, but oneDNN
@@ -212,8 +193,8 @@ def strip_features(
         p2[:, :, r0:r1] = p
         s2[:, :, r0:r1] = _conv(p, w.first[1])
     # C. blocks 3 and 4 as features runs them
-    x3 = _res_block(net.block3, x2p, act)
-    x4 = _res_block(net.block4, net.pool4(x3), act)
+    x3 = net.block3(x2p)
+    x4 = net.block4(net.pool4(x3))
     # channels-last parts: grid_sample (the descriptors' reads) is 4x faster on them than on planes
     p3, p4 = act(_conv(_cl(x3), w.lift3)), act(_conv(_cl(x4), w.lift4))
     ups = []  # each coarse share upsampled along the columns: (B, h_j, Wp * 8), and its row weights

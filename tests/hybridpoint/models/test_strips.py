@@ -14,7 +14,7 @@ import torch.nn.functional as F
 
 from hybridpoint.models import HybridPoint
 from hybridpoint.models.aliked import fastselu, strips
-from hybridpoint.models.aliked.net import fold_batch_norm
+from hybridpoint.models.aliked.net import Selu, fold_batch_norm
 
 from .test_aliked import scene
 
@@ -69,16 +69,19 @@ def test_fast_selu_equals_torch_and_both_paths_agree(nets):
         memory_format=torch.channels_last
     )
     want = F.selu(cl)
-    assert strips.selu_(cl) is cl
+    with torch.no_grad():
+        assert Selu()(cl) is cl
     torch.testing.assert_close(cl, want, atol=2e-7, rtol=2e-7)
     odd = torch.randn(3, 4, 5, 6).permute(0, 2, 1, 3)  # neither layout: torch's SELU, in place all the same
     want = F.selu(odd)
-    assert strips.selu_(odd) is odd
+    with torch.no_grad():
+        assert Selu()(odd) is odd
     torch.testing.assert_close(odd, want, atol=2e-7, rtol=2e-7)
     _, inf = nets
     x = _image((80, 96))
-    f1, s1 = strips.strip_features(inf, x, compiled=True)
-    f2, s2 = strips.strip_features(inf, x, compiled=False)
+    f1, s1 = strips.strip_features(inf, x)
+    with fastselu.disabled():
+        f2, s2 = strips.strip_features(inf, x)
     torch.testing.assert_close(s1, s2, atol=1e-6, rtol=0)
     torch.testing.assert_close(f1.dense(), f2.dense(), atol=1e-6, rtol=0)
 
@@ -94,7 +97,8 @@ def test_fast_selu_off_and_without_a_compiler(monkeypatch, tmp_path):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     assert fastselu.kernel() is None
     y = torch.linspace(-3, 3, 7)
-    assert strips.selu_(y.clone()).equal(torch.selu(y))
+    with torch.no_grad():
+        assert Selu()(y.clone()).equal(torch.selu(y))
     monkeypatch.setattr(fastselu, "_kernel", None)  # the next user builds (or loads) it again
 
 
@@ -150,8 +154,6 @@ def test_extract_runs_the_strips(monkeypatch):
 def test_network_gate_values_and_gradients_equal_torch_selu():
     """AlikedNet's gate (net.Selu: fastselu's loop, torch's SELU backward) against F.selu: values
     in place without gradients, values and input gradients with them, NCHW and channels-last."""
-    from hybridpoint.models.aliked.net import Selu
-
     if fastselu.kernel() is None:
         pytest.skip("no C compiler builds fastselu here: the gate is torch's SELU")
     g = torch.Generator().manual_seed(5)
