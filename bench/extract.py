@@ -10,8 +10,9 @@ every row once (rows measured together share the machine's state; ours, SIFT, th
 and the matmul in one group, the references in another), of:
 
 - ``ours``: ``HybridPoint.load().extract`` (the shipped model, its own inference rule):
-  the fisheye image with its scale rule (``fisheye``, upsampled by ``fisheye_scale``) and
-  without it (``fisheye@1``), the perspective image (``perspective``);
+  the fisheye image with its scale rule (``fisheye``, upsampled by the scale the file's
+  ``fisheye_scales`` gives its size: x2 at 320 px, x1.5 at 480, x1 at 640) and without it
+  (``fisheye@1``), the perspective image (``perspective``);
 - ``ours ... (reference)``: the same extraction the way it ran before the fast path, kept
   as the reference (``AlikedNet.dense``: the feature map built at every pixel; batch norms
   unfolded; contiguous tensors; torch's SELU and NMS); the outputs of the two agree to rounding
@@ -40,18 +41,16 @@ the reference's pair time over ours (the speed-up of the fast path).
 
     python bench/extract.py                           # 320, 480, 640 px; 1 and 2 threads
     python bench/extract.py --sizes 480 --threads 1 --repeat 3
-    python bench/extract.py --sizes 480 --threads 1 --fisheye-scale 1.5   # the scale calibrated at 480 px
+    python bench/extract.py --sizes 480 --threads 1 --fisheye-scale 2   # one scale at every size
 
-``--fisheye-scale`` replaces the model's scale rule for the whole run (the file's x2 was
-chosen on 320 px fisheye images; at 480 px the calibration chooses x1.5:
-docs/results-r480.md).
+``--fisheye-scale`` replaces the model's scale rule for the whole run (one scale at every
+size, as the file had before its size rule: x2, chosen on 320 px fisheye images).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import statistics
 import sys
 import tempfile
@@ -164,8 +163,8 @@ def main(argv=None) -> int:
     if a.fisheye_scale is not None:
         if not a.fisheye_scale > 0:
             ap.error("--fisheye-scale must be > 0")
-        model = type(model)(model.net, dataclasses.replace(model.inference, fisheye_scale=a.fisheye_scale)).eval()
-    s = model.inference.fisheye_scale
+        model = type(model)(model.net, model.inference).configure(fisheye_scale=a.fisheye_scale).eval()
+    scale = {n: model.inference.fisheye_scale_at(n, n) for n in sizes}  # the rule at each size
     ref = reference_aliked()
     sift = cv2.SIFT_create(nfeatures=1000)
     images = {}
@@ -184,14 +183,16 @@ def main(argv=None) -> int:
     net = model._inference_net()  # what extract runs
     # the function's count: AlikedNet.features of the network as loaded (contiguous tensors; on the
     # channels-last copy the deformable convolutions sum their taps in place, which the counter skips)
-    gflop = {n: flops(model.net.features, (round(n * s), round(n * s))) / 1e9 for n in sizes}
-    gflop_dense = {n: flops(model.net.dense, (round(n * s), round(n * s))) / 1e9 for n in sizes}
+    gflop = {n: flops(model.net.features, (round(n * scale[n]),) * 2) / 1e9 for n in sizes}
+    gflop_dense = {n: flops(model.net.dense, (round(n * scale[n]),) * 2) / 1e9 for n in sizes}
     psize = f"{a.perspective_size} px" if a.perspective_size else "the fisheye's size"
+    given = "--fisheye-scale" if a.fisheye_scale is not None else "its rule"
+    rule = f"fisheye scale by {given}: " + ", ".join(f"{n} px x{scale[n]:g}" for n in sizes)
     t = time.perf_counter()
     kernel = fastselu.kernel()  # built on first use (cached), loaded once per process
     selu = f"fastselu's C loop (ready in {time.perf_counter() - t:.2f} s)" if kernel else "torch's (no C compiler)"
     print(
-        f"shipped model: {model.config.variant}, fisheye_scale {s:g}; images from data/cubemaps/{a.location}; "
+        f"shipped model: {model.config.variant}, {rule}; images from data/cubemaps/{a.location}; "
         f"perspective images {psize}; SELU {selu}"
     )
     ws = strips.Workspace()
@@ -203,6 +204,7 @@ def main(argv=None) -> int:
         cv2.setNumThreads(t)
         for n in sizes:
             fe, pe = images[n]
+            s = scale[n]
             fe_up = (np.clip(upsample(fe.astype(np.float32), s), 0, 255) + 0.5).astype(np.uint8)
             x = torch.from_numpy(fe_up.astype(np.float32) / 255.0)[None, None]
             # in two groups of rounds: the reference rows allocate gigabytes, and the pages they
@@ -251,6 +253,7 @@ def main(argv=None) -> int:
     t0 = threads[0]
     if (t0, a.ratio_size) in rows:
         m, share = rows[t0, a.ratio_size]
+        s = scale[a.ratio_size]
         report(
             "extract_network_share",
             share,

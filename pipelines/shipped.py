@@ -48,7 +48,10 @@ fine-tuned seeds or the ``--checkpoint`` files) and the untrained start run by i
 calibrated rule; if that is the start, the published ALIKED-n16 weights ship with that rule.
 The shipped file holds the calibrated rule (fisheye scale; the detection threshold at the
 calibration's floor and the calibrated score threshold as ``min_score``), so it gives the
-keypoints the test scored; ``docs/results.json`` names its sha256.
+keypoints the test scored; ``docs/results.json`` names its sha256. ``python -m
+pipelines.size_rule --out OUT --install`` then adds the fisheye scale by image size, chosen
+on the same validation locations at 320, 480 and 640 px (at 320 px it is this rule's scale);
+its record in the file keeps the sha256 of the file before it, the one the docs name.
 
 Every step is a project command (printed as typed) and is skipped when its output is
 complete, so an interrupted run resumes.
@@ -323,7 +326,7 @@ def install_model(ckpt: Path | None, calibration: Path, label: str, dest: Path =
     if ck is not None and ck["model_config"].get("family") != "aliked":
         raise click.ClickException(f"{ckpt}: only aliked-family checkpoints ship (hybridpoint-aliked-n16.pt)")
     model = HybridAliked.published() if ck is None else HybridAliked.from_checkpoint(ck, ckpt)
-    inf = dataclasses.replace(model.inference, fisheye_scale=float(chosen["scale"]))
+    inf = dataclasses.replace(model.inference, fisheye_scale=float(chosen["scale"]), fisheye_scales=())
     if chosen["threshold"] is not None:
         inf = dataclasses.replace(inf, threshold=ALIKED_FLOOR, min_score=float(chosen["threshold"]))
     model.inference = inf

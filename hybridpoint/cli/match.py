@@ -53,7 +53,8 @@ MIN_SCALED_SIDE = 32  # px a side of the fisheye image at --fisheye-scale: ALIKE
     default=None,
     metavar="S",
     help="Upsample the fisheye image by S (0 < S <= 8) before detection, for aliked-family checkpoints "
-    "(the shipped model). Default: the checkpoint's own rule (the shipped model: 2). Example: 1.5.",
+    "(the shipped model), at any size. Default: the checkpoint's own rule (the shipped model's by the "
+    "image's longer side, nearest of 320 px: 2, 480 px: 1.5, 640 px: 1). Example: 1.5.",
 )
 @click.option(
     "--detection-threshold",

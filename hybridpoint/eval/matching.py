@@ -250,8 +250,9 @@ def apply_overrides(method, spec, fisheye_scale: float | None = None, threshold:
     threshold, ``inference.min_score`` where the checkpoint holds a calibrated one (its
     detection threshold at the calibration's floor, as the shipped model), else
     ``inference.threshold``; and ``inference.fisheye_scale`` where the family has a fisheye
-    rule (the aliked family). The paper's family has none, so ``fisheye_scale`` is refused
-    for it (``--method ours@S`` upsamples its fisheye image). Other methods, and a fisheye scale
+    rule (the aliked family), one scale at every size in place of its size rule. The paper's
+    family has none, so ``fisheye_scale`` is refused for it (``--method ours@S`` upsamples its
+    fisheye image). Other methods, and a fisheye scale
     on top of ``METHOD@S`` / ``METHOD@rect``, are refused.
     """
     if fisheye_scale is None and threshold is None:

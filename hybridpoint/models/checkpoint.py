@@ -28,9 +28,14 @@ def save_checkpoint(obj, path: str | Path) -> None:
     ``obj``: serialised in memory first (a file's zip archive would be named after its
     temporary name), then written under a temporary name and renamed (a full disk fails as
     an OSError naming ``path``)."""
+    write_bytes_atomic(path, checkpoint_bytes(obj))
+
+
+def checkpoint_bytes(obj) -> bytes:
+    """The bytes ``save_checkpoint`` writes for ``obj`` (``torch.save`` in memory)."""
     buf = io.BytesIO()
     torch.save(obj, buf)
-    write_bytes_atomic(path, buf.getbuffer())
+    return buf.getvalue()
 
 
 def shipped_checkpoint() -> Path:

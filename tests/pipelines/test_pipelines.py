@@ -216,3 +216,44 @@ def test_shipped_recipe_quick(tmp_path):
     assert set(s160["sets"]) == {"h-test-equi190", "h-test-ds"}
     assert ShardSet(out / "r160" / "h-test-ds").sample(0)["fisheye/image"].shape == (160, 160)
     assert (out / "r160" / "results.md").read_text().startswith("# Results at 160 px")
+    # pipelines.size_rule: the checkpoint's scale at 160 and 320 px on the validation sets, installed
+    import hashlib
+    import shutil
+
+    from hybridpoint.models import HybridPoint, read_checkpoint
+
+    ck = tmp_path / "sized.pt"
+    shutil.copy(ft, ck)
+    before = hashlib.sha256(ck.read_bytes()).hexdigest()
+    args = ["pipelines.size_rule", "--out", str(out), "--sizes", "160,320", "--checkpoint", str(ck), "--quick"]
+    _run([*args, "--install"], REPO)
+    rec = json.loads((out / "size-rule.json").read_text())
+    assert rec["base_sha256"] == before and set(rec["sizes"]) == {"160", "320"}
+    for side, r in rec["sizes"].items():  # the protocol's rule, worked by hand on the rows at the threshold
+        cal = json.loads((out / f"r{side}" / "cal-size-rule" / "calibration.json").read_text())
+        floor = cal["reference"]["floor"]
+        rows = [x for x in cal["methods"]["ours"]["table"] if x["threshold"] == rec["threshold"]]
+        assert sorted(x["scale"] for x in rows) == [1.0, 2.0] and r["floor"] == floor
+        ok = [x for x in rows if x["correct@3"] >= floor]
+        best = (
+            max(ok, key=lambda x: (x["mms@3"] or 0.0, -x["scale"]))
+            if ok
+            else max(rows, key=lambda x: (x["correct@3"], -x["scale"]))
+        )
+        assert r["scale"] == best["scale"]
+    assert ShardSet(out / "r160" / "h-val-equi190").sample(0)["fisheye/image"].shape == (160, 160)
+    model = HybridPoint.load(ck)
+    assert (
+        [list(p) for p in model.inference.fisheye_scales]
+        == rec["rule"]
+        == [[160, rec["sizes"]["160"]["scale"]], [320, rec["sizes"]["320"]["scale"]]]
+    )
+    installed = read_checkpoint(ck)
+    assert installed["size_rule"]["base_sha256"] == before
+    from hybridpoint.models.checkpoint import checkpoint_bytes
+    from pipelines.size_rule import without_size_rule
+
+    assert hashlib.sha256(checkpoint_bytes(without_size_rule(installed))).hexdigest() == before  # nothing else moved
+    again = ck.read_bytes()
+    r = _run([*args, "--install"], REPO)  # a rerun: the calibrations skipped, the same file
+    assert "$ hybrid-eval" not in r.stdout and ck.read_bytes() == again

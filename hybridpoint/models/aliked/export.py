@@ -29,7 +29,9 @@ Steps inside the graph (exactly ``aliked.detect`` and ``SDDH``; README "Outside 
 6. SDDH descriptors at the refined points (see ``aliked.SDDH``), L2-normalised.
 
 Outside the graph (``onnx_extract``, written into the file's metadata): a fisheye image is
-resized by ``fisheye_scale`` (a perspective one by ``perspective_scale``) with bilinear
+resized by ``fisheye_scale``, or where the metadata's ``fisheye_scales`` lists (side, scale)
+points by the scale of the point nearest the image's longer side by ratio (a perspective one by
+``perspective_scale``), with bilinear
 interpolation on pixel centres (OpenCV ``INTER_LINEAR``) to round(W s) x round(H s), and the
 keypoints are mapped back by x_in = (x + 0.5) / s - 0.5.
 
@@ -70,7 +72,7 @@ from torch import nn
 from ...io import InputError, atomic_path
 from ..checkpoint import shipped_checkpoint, to_float_image
 from ..paper.model import HybridPoint
-from .model import HybridAliked
+from .model import HybridAliked, InferenceConfig
 from .net import SDDH, AlikedNet
 
 ONNX_FORMAT = "hybridpoint-onnx"
@@ -226,11 +228,23 @@ class OnnxExtractor(nn.Module):
         )
 
 
+def fisheye_rule_text(inf) -> str:
+    """How a fisheye image's scale is chosen, in words (the metadata's inference_rule)."""
+    if not inf.fisheye_scales:
+        return f"fisheye_scale={inf.fisheye_scale:g}"
+    pts = ", ".join(f"{side} px: {scale:g}" for side, scale in inf.fisheye_scales)
+    return (
+        f"the scale of the fisheye_scales point ({pts}) whose side is nearest the image's longer side "
+        "by ratio, |log(side / point)| least (a tie: the smaller point)"
+    )
+
+
 def inference_metadata(model, size: tuple[int, int] | None, max_keypoints: int, checkpoint: str) -> dict[str, str]:
     """The ONNX file's metadata_props: the inference rule, for users outside Python."""
     inf = model.inference
     rule = {
         "fisheye_scale": inf.fisheye_scale,
+        "fisheye_scales": [list(p) for p in inf.fisheye_scales],
         "perspective_scale": inf.perspective_scale,
         "threshold": inf.threshold,
         "nms_radius": inf.nms_radius,
@@ -253,7 +267,7 @@ def inference_metadata(model, size: tuple[int, int] | None, max_keypoints: int, 
             "feature_map (1, D, H, W)"
         ),
         "inference_rule": (
-            f"resize a fisheye image by fisheye_scale={inf.fisheye_scale:g} (a perspective one by "
+            f"resize a fisheye image by {fisheye_rule_text(inf)} (a perspective one by "
             f"perspective_scale={inf.perspective_scale:g}) with bilinear interpolation on pixel centres "
             "(OpenCV INTER_LINEAR) to round(W*s) x round(H*s); run; keep the first num_keypoints rows; "
             "map keypoints back by x_in = (x + 0.5) / s - 0.5. Inside the graph: NMS radius "
@@ -263,7 +277,12 @@ def inference_metadata(model, size: tuple[int, int] | None, max_keypoints: int, 
         ),
         "inference": json.dumps(rule, sort_keys=True),
     }
-    meta.update({k: f"{v:g}" if isinstance(v, float) else str(v) for k, v in rule.items()})
+    meta.update(
+        {
+            k: f"{v:g}" if isinstance(v, float) else json.dumps(v) if isinstance(v, list) else str(v)
+            for k, v in rule.items()
+        }
+    )
     return meta
 
 
@@ -396,11 +415,14 @@ def onnx_extract(session, image: np.ndarray, fisheye: bool = False) -> dict[str,
 
     ``session``: an ``onnxruntime.InferenceSession`` of a file ``export_onnx`` wrote;
     ``image``: a grayscale (H, W) image, uint8 or float in [0, 1]; ``fisheye``: apply the
-    file's ``fisheye_scale`` (else ``perspective_scale``). Returns ``keypoints`` (N, 2) (x, y)
+    file's fisheye rule (``fisheye_scales`` at the image's size, else ``fisheye_scale``;
+    without it ``perspective_scale``). Returns ``keypoints`` (N, 2) (x, y)
     in ``image``'s pixels, ``scores`` (N,) descending, ``descriptors`` (N, D) unit rows.
 
-    Steps (any language): 1. to float32 in [0, 1] (uint8 / 255); 2. s = fisheye_scale or
-    perspective_scale from the metadata; resize by s, bilinear on pixel centres, to
+    Steps (any language): 1. to float32 in [0, 1] (uint8 / 255); 2. s from the metadata: for
+    a fisheye image the scale of the ``fisheye_scales`` point [side, scale]
+    nearest max(H, W) by |log(max(H, W) / side)| (a tie: the smaller side), or ``fisheye_scale``
+    if that list is empty; else ``perspective_scale``; resize by s, bilinear on pixel centres, to
     round(W s) x round(H s); 3. run with input ``image`` (1, 1, H', W'); 4. n = num_keypoints,
     keep the first n rows of keypoints, scores, descriptors; 5. x_in = (x + 0.5) / s - 0.5 (and y).
     """
@@ -408,7 +430,13 @@ def onnx_extract(session, image: np.ndarray, fisheye: bool = False) -> dict[str,
     if not meta.get("hybridpoint.format", "").startswith(ONNX_FORMAT + "/"):
         raise InputError("onnx_extract: not a hybridpoint ONNX export (no hybridpoint.format in its metadata)")
     x = to_float_image(image, "onnx_extract")[0].numpy()  # the checks and the [0, 1] scaling of extract
-    s = float(meta["fisheye_scale"] if fisheye else meta["perspective_scale"])
+    if fisheye:  # the file's size rule ([side, scale] points; none in files written before it)
+        rule = InferenceConfig(
+            float(meta["fisheye_scale"]), fisheye_scales=json.loads(meta.get("fisheye_scales", "[]"))
+        )
+        s = rule.fisheye_scale_at(*x.shape)
+    else:
+        s = float(meta["perspective_scale"])
     x = np.ascontiguousarray(_resize_bilinear(x, s))
     if meta["input_size"] != "dynamic":
         want = tuple(int(v) for v in meta["input_size"].split("x"))

@@ -8,14 +8,16 @@ threshold); ``Extractor.load`` (``HybridPoint.load``) dispatches on the family, 
 command that takes a checkpoint takes these.
 
 ``extract(images, fisheye=...)``: images flagged as fisheye are upsampled by
-``inference.fisheye_scale`` before detection and their keypoints mapped back to the
-input's pixels; the network was trained that way (``hybridpoint.training.finetune``).
+``inference.fisheye_scale`` (or by the scale ``inference.fisheye_scales`` gives their size)
+before detection and their keypoints mapped back to the input's pixels; the network was
+trained that way (``hybridpoint.training.finetune``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import math
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,6 +52,36 @@ class InferenceConfig:
     # keypoints whose refined score (the one returned) is below this are dropped after detection:
     # the form of threshold that hybrid-eval --calibrate chooses (eval/protocol.py); 0 = none
     min_score: float = 0.0
+    # the fisheye scale by image size, each point chosen on validation pairs at that size
+    # (pipelines.size_rule): (side px, scale) points; a fisheye image is upsampled by the scale
+    # of the point whose side is nearest its longer side, by ratio (``fisheye_scale_at``).
+    # Empty: ``fisheye_scale`` at every size. Setting ``fisheye_scale`` alone through
+    # ``HybridAliked.configure`` (--fisheye-scale, METHOD@S) empties it.
+    fisheye_scales: tuple[tuple[int, float], ...] = ()
+
+    def __post_init__(self):
+        try:
+            pts = tuple(sorted((int(side), float(scale)) for side, scale in self.fisheye_scales))
+        except (TypeError, ValueError):
+            raise InputError(
+                f"inference config: fisheye_scales must be (side px, scale) pairs, got {self.fisheye_scales!r}"
+            ) from None
+        bad = [p for p in pts if not (p[0] > 0 and p[1] > 0)]
+        if bad or len({p[0] for p in pts}) != len(pts):
+            raise InputError(
+                "inference config: fisheye_scales: each side once, side > 0 and scale > 0; "
+                f"got {list(self.fisheye_scales)}"
+            )
+        self.fisheye_scales = pts
+
+    def fisheye_scale_at(self, height: int, width: int) -> float:
+        """The upsampling factor of a ``height`` x ``width`` fisheye image: the scale of the
+        ``fisheye_scales`` point nearest max(height, width) by ratio (a tie: the smaller side's),
+        else ``fisheye_scale``."""
+        if not self.fisheye_scales:
+            return self.fisheye_scale
+        side = max(height, width)
+        return min(self.fisheye_scales, key=lambda p: (abs(math.log(side / p[0])), p[0]))[1]
 
 
 def published_weights(variant: str) -> Path:
@@ -67,9 +99,10 @@ def published_weights(variant: str) -> Path:
 class HybridAliked(Extractor):
     """Load, save and extract with an ``AlikedNet`` (see the module docstring).
 
-    ``fisheye=``: images flagged fisheye are upsampled by ``inference.fisheye_scale`` (the
-    others by ``inference.perspective_scale``) before detection and their keypoints mapped
-    back to the input's pixels. ``batch_size`` changes nothing: each image is one forward
+    ``fisheye=``: images flagged fisheye are upsampled by ``inference.fisheye_scale_at`` their
+    size (``fisheye_scales``, else ``fisheye_scale``), the others by
+    ``inference.perspective_scale``, before detection, and their keypoints mapped back to the
+    input's pixels. ``batch_size`` changes nothing: each image is one forward
     pass (at its own scale). The settings (``InferenceConfig``) come from the checkpoint.
     """
 
@@ -135,6 +168,13 @@ class HybridAliked(Extractor):
         model = cls(net, inference).eval()
         return model.to(device) if device is not None else model
 
+    def configure(self, **changes) -> HybridAliked:
+        """``Extractor.configure``; ``fisheye_scale`` given without ``fisheye_scales`` is one scale
+        at every size (an override: --fisheye-scale, METHOD@S), so it empties the size rule."""
+        if "fisheye_scale" in changes:
+            changes.setdefault("fisheye_scales", ())
+        return super().configure(**changes)
+
     def _prepare_inference(self, net: AlikedNet) -> AlikedNet:
         """Batch norms folded (aliked.fold_batch_norm); channels-last weights on CPU come with the base class."""
         return fold_batch_norm(net)
@@ -151,7 +191,7 @@ class HybridAliked(Extractor):
         out = []
         for i, (im, fl) in enumerate(zip(imgs, flags)):
             t = im[0].cpu().numpy()
-            s = inf.fisheye_scale if fl else inf.perspective_scale
+            s = inf.fisheye_scale_at(*t.shape) if fl else inf.perspective_scale
             x = torch.from_numpy(np.ascontiguousarray(upsample(t, s)))[None, None].to(self.device)
             # the feature map read at the keypoints only; on a CPU strip by strip in reused buffers
             fmap, score = inference_features(net, x, workspace=self._workspace())

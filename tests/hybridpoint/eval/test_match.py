@@ -224,6 +224,11 @@ def _check_same(res, feats):
     np.testing.assert_allclose(np.array(res["matches"]).reshape(-1, 5)[:, :4], xy, atol=1e-3)
 
 
+def as_json(d: dict) -> dict:
+    """``d`` as matches.json holds it (tuples as lists)."""
+    return json.loads(json.dumps(d))
+
+
 def test_detection_threshold_and_fisheye_scale_override_the_shipped_rule(small_pair, tmp_path):
     import dataclasses
 
@@ -246,7 +251,7 @@ def test_detection_threshold_and_fisheye_scale_override_the_shipped_rule(small_p
         return model.extract([fe, persp], max_keypoints=5000, fisheye=[True, False])
 
     _check_same(default, api())
-    assert default["method"]["inference"] == dataclasses.asdict(own)
+    assert default["method"]["inference"] == as_json(dataclasses.asdict(own))
     # the threshold the rule applies: the calibrated score threshold where the checkpoint holds one
     # (detection at the calibration's floor), else the detection threshold
     key = "min_score" if own.min_score > 0 else "threshold"
@@ -258,10 +263,14 @@ def test_detection_threshold_and_fisheye_scale_override_the_shipped_rule(small_p
         keep = [f["scores"] >= np.float32(0.05) for f in floor]
         _check_same(low, [{k: f[k][m] for k in ("keypoints", "descriptors")} for f, m in zip(floor, keep)])
     _check_same(low, api(**{key: 0.05}))
-    assert low["method"]["inference"] == {**dataclasses.asdict(own), key: 0.05}
-    _check_same(scaled, api(fisheye_scale=1.5))
-    assert scaled["method"]["inference"] == {**dataclasses.asdict(own), "fisheye_scale": 1.5}
-    _check_same(both, api(fisheye_scale=3.0, **{key: 0.3}))
+    assert low["method"]["inference"] == as_json({**dataclasses.asdict(own), key: 0.05})
+    # --fisheye-scale: one scale at every size, in place of the file's size rule
+    assert own.fisheye_scale_at(*fe.shape[:2]) != 1.5
+    _check_same(scaled, api(fisheye_scale=1.5, fisheye_scales=()))
+    assert scaled["method"]["inference"] == as_json(
+        {**dataclasses.asdict(own), "fisheye_scale": 1.5, "fisheye_scales": []}
+    )
+    _check_same(both, api(fisheye_scale=3.0, fisheye_scales=(), **{key: 0.3}))
     # and they change what is extracted: a lower threshold keeps more keypoints in both images,
     # another fisheye scale other fisheye keypoints (the perspective image is untouched)
     assert low["keypoints"][0] > default["keypoints"][0] and low["keypoints"][1] > default["keypoints"][1]
@@ -332,7 +341,8 @@ def test_help_shows_the_override_flags_with_the_shipped_defaults(capsys):
     text = " ".join(capsys.readouterr().out.split())
     inf = read_checkpoint(shipped_checkpoint())["inference"]
     assert "--fisheye-scale S Upsample the fisheye image by S (0 < S <= 8)" in text
-    assert f"(the shipped model: {inf['fisheye_scale']:g})" in text
+    points = ", ".join(f"{side} px: {scale:g}" for side, scale in inf["fisheye_scales"])  # its size rule
+    assert f"(the shipped model's by the image's longer side, nearest of {points})" in text
     assert "--detection-threshold T Detection threshold T (0 <= T < 1)" in text
     rule = inf["min_score"] if inf.get("min_score", 0) > 0 else inf["threshold"]  # the threshold its rule applies
     assert f"(the shipped model: {rule:g}" in text

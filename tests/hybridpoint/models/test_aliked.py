@@ -210,3 +210,49 @@ def test_variants_table():
         assert net.block4.conv1.regular_conv.out_channels == c4
     with pytest.raises(InputError):
         AlikedNet("aliked-x")
+
+
+def test_fisheye_scale_at_is_the_nearest_point_by_ratio():
+    """The size rule against a brute-force search over the sides (log distances compared as
+    ratios max/min, an independent form), ties to the smaller side, and its checks."""
+    inf = InferenceConfig(fisheye_scale=3.0, fisheye_scales=[[640, 1.0], (320, 2), [480, 1.5]])
+    assert inf.fisheye_scales == ((320, 2.0), (480, 1.5), (640, 1.0))  # sorted, typed
+    pts = dict(inf.fisheye_scales)
+    for h, w in [(1, 1), (200, 320), (320, 320), (391, 100), (392, 392), (480, 300), (554, 554), (555, 1), (4000, 9)]:
+        side = max(h, w)
+        want = min(pts, key=lambda p: (max(side, p) / min(side, p), p))
+        assert inf.fisheye_scale_at(h, w) == pts[want], (h, w)
+    # exactly between 320 and 480 (the geometric mean, 391.9...): 391 -> 320's, 392 -> 480's
+    assert inf.fisheye_scale_at(391, 391) == 2.0 and inf.fisheye_scale_at(392, 392) == 1.5
+    tie = InferenceConfig(fisheye_scales=((100, 2.0), (400, 1.0)))  # 200 is at ratio 2 from both
+    assert tie.fisheye_scale_at(200, 200) == 2.0
+    assert InferenceConfig(fisheye_scale=1.25).fisheye_scale_at(50, 5000) == 1.25  # no points: the one scale
+    for bad in ([[320, 0.0]], [[0, 2.0]], [[320, 2.0], [320, 1.5]], [[320]], "x", [[320, "two"]]):
+        with pytest.raises(InputError, match="fisheye_scales"):
+            InferenceConfig(fisheye_scales=bad)
+
+
+def test_extract_applies_the_size_rule_and_an_override_replaces_it(tmp_path):
+    """A fisheye image takes its size's scale: keypoints and descriptors equal those of the same
+    model with that one scale (``configure(fisheye_scale=...)``, which empties the rule); the rule
+    survives a checkpoint's round trip; a perspective image ignores it."""
+    torch.manual_seed(0)
+    rule = ((64, 2.0), (96, 1.5), (128, 1.0))
+    model = HybridAliked(AlikedNet("aliked-t16").eval(), InferenceConfig(fisheye_scale=2.5, fisheye_scales=rule))
+    model.save(tmp_path / "m.pt")
+    loaded = HybridPoint.load(tmp_path / "m.pt")
+    assert loaded.inference.fisheye_scales == rule
+    for size, scale in [(64, 2.0), (96, 1.5), (132, 1.0)]:
+        img = scene((size, size - 8), seed=size)
+        got = loaded.extract(img, max_keypoints=50, fisheye=True)
+        fixed = HybridAliked(loaded.net, loaded.inference).configure(fisheye_scale=scale)
+        assert fixed.inference.fisheye_scales == () and fixed.inference.fisheye_scale == scale
+        want = fixed.extract(img, max_keypoints=50, fisheye=True)
+        assert len(want["keypoints"]) > 0
+        np.testing.assert_array_equal(got["keypoints"], want["keypoints"])
+        np.testing.assert_array_equal(got["descriptors"], want["descriptors"])
+        other = HybridAliked(loaded.net, loaded.inference).configure(fisheye_scale=2.5)
+        if scale != 2.5:  # not vacuous: another scale gives other keypoints
+            assert not np.array_equal(other.extract(img, max_keypoints=50, fisheye=True)["keypoints"], got["keypoints"])
+        persp = loaded.extract(img, max_keypoints=50, fisheye=False)
+        np.testing.assert_array_equal(persp["keypoints"], fixed.extract(img, max_keypoints=50)["keypoints"])

@@ -87,8 +87,8 @@ def dynamic_file(tmp_path_factory):
 @pytest.mark.soak
 @pytest.mark.parametrize(
     "name,size,fisheye",
-    [("fisheye", 256, True), ("perspective", None, False), ("fisheye", 256, False)],
-    ids=["fisheye256-at-scale2", "perspective320", "fisheye256-at-scale1"],
+    [("fisheye", 256, True), ("fisheye", 480, True), ("perspective", None, False), ("fisheye", 256, False)],
+    ids=["fisheye256-at-scale2", "fisheye480-at-scale1.5", "perspective320", "fisheye256-at-scale1"],
 )
 def test_dynamic_export_equals_the_torch_model(model, dynamic_file, name, size, fisheye):
     from hybridpoint.models.aliked.export import onnx_extract
@@ -98,7 +98,8 @@ def test_dynamic_export_equals_the_torch_model(model, dynamic_file, name, size, 
     assert [i.shape for i in sess.get_inputs()] == [[1, 1, "height", "width"]]
     assert_same_keypoints(onnx_extract(sess, img, fisheye=fisheye), model.extract(img, fisheye=fisheye))
     # the dense maps, at the network's input size (512x512 for the fisheye image at scale 2)
-    s = model.inference.fisheye_scale if fisheye else model.inference.perspective_scale
+    s = model.inference.fisheye_scale_at(*img.shape) if fisheye else model.inference.perspective_scale
+    assert s == {(256, True): 2.0, (480, True): 1.5}.get((img.shape[0], fisheye), 1.0)  # the file's size rule
     x = np.ascontiguousarray(upsample(img.astype(np.float32) / np.float32(255.0), s))[None, None]
     score, fmap = sess.run(["score_map", "feature_map"], {"image": x})
     with torch.no_grad():
@@ -126,7 +127,10 @@ def test_metadata_holds_the_inference_rule(model, dynamic_file):
     assert rule["border"] == inf.border == int(meta["border"])
     assert rule["perspective_scale"] == inf.perspective_scale and rule["min_score"] == inf.min_score
     assert rule["max_keypoints"] == 1000
-    assert "fisheye_scale=2" in meta["inference_rule"] and "(x + 0.5) / s - 0.5" in meta["inference_rule"]
+    assert rule["fisheye_scales"] == json.loads(meta["fisheye_scales"]) == [[320, 2.0], [480, 1.5], [640, 1.0]]
+    assert [list(p) for p in inf.fisheye_scales] == rule["fisheye_scales"]
+    assert "320 px: 2, 480 px: 1.5, 640 px: 1" in meta["inference_rule"]
+    assert "(x + 0.5) / s - 0.5" in meta["inference_rule"]
 
 
 @needs_onnx
