@@ -4,8 +4,9 @@
 ``sample-perspectives`` config with only the fisheye's stored size changed; the views stay
 320 px), every method calibrated again on those validation pairs by the same rule, then
 tested once on those test pairs. Run it after ``pipelines.shipped`` with the same ``--out``;
-it chooses nothing that ships (the shipped rule was chosen at 320 px), it reports whether the
-ranking holds at another resolution.
+it chooses nothing that ships (the shipped file's scale by size comes from
+``pipelines.size_rule``, on the same validation sets), it reports whether the ranking holds at
+another resolution.
 
     python -m pipelines.resolution --out runs/shipped --size 480 \\
         --checkpoint ours-s0=A.pt --checkpoint ours-s1=B.pt --checkpoint ours-s2=C.pt
@@ -64,7 +65,8 @@ def page(summary: dict, size: int) -> str:
         f"Made by `python -m pipelines.resolution --size {size}` after `pipelines.shipped`: the validation "
         f"and test sets of that run made again with the fisheye images stored at {size} px (the same renders "
         "and view draws), every method calibrated again on the validation pairs and tested once. It chooses "
-        "nothing that ships: the shipped rule was chosen at 320 px."
+        "nothing that ships: the shipped file's fisheye scale at each size comes from `pipelines.size_rule`, "
+        "the same rule on these validation pairs (only the shipped model and SIFT, at the file's threshold)."
     )
     return f"{first}\n\n{note}\n\n{rest}"
 

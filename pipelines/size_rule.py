@@ -18,7 +18,7 @@ MMS@3 and correct@3 at the threshold, the floor, the choice). ``--install`` writ
 (side, scale) points into the checkpoint as ``inference.fisheye_scales``
 (``InferenceConfig.fisheye_scale_at``: an image takes the point nearest its longer side by
 ratio) with this record as its ``size_rule`` entry, atomically; nothing else in the file
-changes (``without_size_rule`` gives the bytes it had, whose sha256 the record keeps).
+changes (``without_size_rule`` gives back the dict it had, whose bytes' sha256 the record keeps).
 No test location is read.
 """
 
@@ -67,10 +67,21 @@ def choose_scale(calibration: dict, label: str, threshold: float) -> dict:
     return {"rows": rows, "chosen": choose(rows, calibration["reference"]["floor"])}
 
 
+def with_size_rule(base: dict, record: dict) -> dict:
+    """The checkpoint dict ``base`` with the record's points as ``inference.fisheye_scales`` and
+    the record (which keeps ``base``'s inference dict) as ``size_rule``."""
+    out = dict(base)
+    out["inference"] = {**base["inference"], "fisheye_scales": tuple(tuple(p) for p in record["rule"])}
+    out["size_rule"] = {**record, "base_inference": base["inference"]}
+    return out
+
+
 def without_size_rule(ck: dict) -> dict:
-    """The checkpoint dict as it was before ``--install``: no ``size_rule``, no ``fisheye_scales``."""
+    """The checkpoint dict as it was before ``with_size_rule`` (``ck`` itself if it has no rule)."""
+    if "size_rule" not in ck:
+        return ck
     out = {k: v for k, v in ck.items() if k != "size_rule"}
-    out["inference"] = {k: v for k, v in ck["inference"].items() if k != "fisheye_scales"}
+    out["inference"] = ck["size_rule"]["base_inference"]
     return out
 
 
@@ -188,10 +199,7 @@ def main(out, sizes, checkpoint, scales, install, quick) -> None:
     write_text_atomic(out / "size-rule.md", page(record))
     print(page(record))
     if install:
-        new = dict(base)
-        new["inference"] = {**base["inference"], "fisheye_scales": tuple(tuple(p) for p in record["rule"])}
-        new["size_rule"] = {k: v for k, v in record.items() if k != "checkpoint"}
-        save_checkpoint(new, checkpoint)
+        save_checkpoint(with_size_rule(base, {k: v for k, v in record.items() if k != "checkpoint"}), checkpoint)
         print(f"installed the rule into {checkpoint}")
     print(f"wrote {out / 'size-rule.md'} ({(time.perf_counter() - t0) / 60:.1f} min)")
 
