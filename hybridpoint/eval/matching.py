@@ -252,8 +252,8 @@ def apply_overrides(method, spec, fisheye_scale: float | None = None, threshold:
     ``inference.threshold``; and ``inference.fisheye_scale`` where the family has a fisheye
     rule (the aliked family), one scale at every size in place of its size rule. The paper's
     family has none, so ``fisheye_scale`` is refused for it (``--method ours@S`` upsamples its
-    fisheye image). Other methods, and a fisheye scale
-    on top of ``METHOD@S`` / ``METHOD@rect``, are refused.
+    fisheye image). Other methods, and a fisheye scale on top of ``METHOD@S`` /
+    ``METHOD@rect``, are refused.
     """
     if fisheye_scale is None and threshold is None:
         return method
