@@ -549,13 +549,19 @@ def detect(
     valid_mask: torch.Tensor | None = None,
     subpixel: bool = True,
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Keypoints from score maps (B, 1, H, W): NMS, border, top-k by score, soft-argmax refinement."""
+    """Keypoints from score maps (B, 1, H, W): NMS, border, top-k by score, soft-argmax refinement
+    (in float32 for a half-precision map)."""
     picked = select_keypoints(score[:, 0].detach(), threshold, max_keypoints, nms_radius, border, valid_mask)
     if not subpixel:
         return picked
     out = []
+    half = score.dtype in (torch.float16, torch.bfloat16)  # a network run under autocast
     for i, (kp, _) in enumerate(picked):
-        xy, s = refine_keypoints(score[i, 0], kp, radius=nms_radius)
+        if half:  # refined in float32: in half precision the soft-argmax would round the keypoints
+            with torch.autocast(score.device.type, enabled=False):  # (bf16: steps of 2 px at x = 500)
+                xy, s = refine_keypoints(score[i, 0].float(), kp, radius=nms_radius)
+        else:
+            xy, s = refine_keypoints(score[i, 0], kp, radius=nms_radius)
         order = torch.sort(s.detach(), descending=True, stable=True).indices
         out.append((xy[order], s[order]))
     return out

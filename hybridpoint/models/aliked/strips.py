@@ -239,11 +239,12 @@ def inference_features(
 ) -> tuple[FeatureField, torch.Tensor]:
     """``net.features(image)`` without gradients for an inference copy (batch norms folded): on
     a CPU, for an ``AlikedNet`` and a gray image, ``strip_features`` (in ``workspace``'s buffers
-    where one is given: the result is valid until its next use); otherwise ``features``."""
+    where one is given: the result is valid until its next use); otherwise (a GPU, CPU autocast)
+    ``features``."""
     if not isinstance(net, AlikedNet):
         with torch.no_grad():
             return net.features(image)
-    if image.device.type == "cpu" and image.ndim == 4 and image.shape[1] == 1:
-        return strip_features(net, image, workspace=workspace)
+    if image.device.type == "cpu" and image.ndim == 4 and image.shape[1] == 1 and not torch.is_autocast_enabled("cpu"):
+        return strip_features(net, image, workspace=workspace)  # (float32 throughout: not under autocast)
     with torch.no_grad():
         return AlikedNet.features(net, image)

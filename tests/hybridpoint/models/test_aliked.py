@@ -4,6 +4,7 @@ against a brute-force soft-argmax, checkpoints, and fisheye upsampling."""
 from __future__ import annotations
 
 import importlib.util
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -256,3 +257,32 @@ def test_extract_applies_the_size_rule_and_an_override_replaces_it(tmp_path):
             assert not np.array_equal(other.extract(img, max_keypoints=50, fisheye=True)["keypoints"], got["keypoints"])
         persp = loaded.extract(img, max_keypoints=50, fisheye=False)
         np.testing.assert_array_equal(persp["keypoints"], fixed.extract(img, max_keypoints=50)["keypoints"])
+
+
+def test_a_half_precision_score_map_is_refined_in_float32():
+    """detect on a bf16 map (a network under autocast) gives what it gives on the same values in
+    float32: bf16 keeps 8 bits, so a soft-argmax in it would move keypoints by up to 2 px at
+    x = 500. Also under CPU autocast (where the matrix product of the refinement would run in
+    bf16), and extract under it runs the network in bf16 and keeps the fp32 keypoints close."""
+    torch.manual_seed(0)
+    score = torch.rand(1, 1, 96, 600).pow(8).to(torch.bfloat16)  # peaks; x up to 599
+    want = detect(score.float(), 200, 0.05, 2, 2)[0]
+    for ctx in (
+        torch.autocast("cpu", dtype=torch.bfloat16, enabled=False),
+        torch.autocast("cpu", dtype=torch.bfloat16),
+    ):
+        with ctx:
+            kp, sc = detect(score, 200, 0.05, 2, 2)[0]
+        assert kp.dtype == torch.float32 and len(kp) == len(want[0]) > 50
+        torch.testing.assert_close(kp, want[0], rtol=0, atol=0)
+        torch.testing.assert_close(sc, want[1], rtol=0, atol=0)
+    rounded = refine_keypoints(score[0, 0], want[0].round(), radius=2)[0].float()  # the bf16 soft-argmax
+    assert (rounded - want[0]).abs().max() > 0.25  # not vacuous: in bf16 they move
+    model = HybridPoint.load()  # the shipped model on a real view (a random network's map is flat)
+    img = cv2.imread(str(Path(__file__).resolve().parents[3] / "data" / "examples" / "perspective.png"), 0)
+    a = model.extract(img, max_keypoints=300)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        b = model.extract(img, max_keypoints=300)
+    assert b["keypoints"].dtype == np.float32 and len(b["keypoints"]) == 300
+    d = np.linalg.norm(a["keypoints"][:, None] - b["keypoints"][None], axis=-1).min(axis=1)
+    assert np.median(d) < 0.25, np.median(d)
