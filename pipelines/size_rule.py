@@ -32,7 +32,7 @@ from pathlib import Path
 
 import click
 
-from hybridpoint.io import write_json_atomic, write_text_atomic
+from hybridpoint.io import InputError, write_json_atomic, write_text_atomic
 
 from . import steps
 from .resolution import resized_set
@@ -60,7 +60,7 @@ def choose_scale(calibration: dict, label: str, threshold: float) -> dict:
 
     rows = [r for r in calibration["methods"][label]["table"] if r["threshold"] == threshold]
     if not rows:
-        raise click.ClickException(
+        raise InputError(
             f"{label}: threshold {threshold:g} is not on the calibration's grid; "
             "a size rule keeps the checkpoint's threshold"
         )
@@ -161,11 +161,14 @@ def main(out, sizes, checkpoint, scales, install, quick) -> None:
         sys.exit(2)
     base = without_size_rule(ck)
     threshold = checkpoint_threshold(base["inference"])
+    base_sha = hashlib.sha256(checkpoint_bytes(base)).hexdigest()
+    # the calibrations must be of this file or of the file it was before its rule (the same weights)
+    same_weights = {hashlib.sha256(checkpoint.read_bytes()).hexdigest(), base_sha}
     log = out / "size-rule-commands.jsonl"
     made_at = stored_side(val[0])
     record = {
         "checkpoint": str(checkpoint),
-        "base_sha256": hashlib.sha256(checkpoint_bytes(base)).hexdigest(),
+        "base_sha256": base_sha,
         "threshold": threshold,
         "scales": grid,
         "sizes": {},
@@ -183,6 +186,12 @@ def main(out, sizes, checkpoint, scales, install, quick) -> None:
                 log=log,
             )
         cal = json.loads(cal_path.read_text())
+        used = {d.get("sha256") for k, d in cal.get("method_details", {}).items() if k.split("@")[0] == "ours"}
+        if not used <= same_weights:  # a calibration kept from a run of another checkpoint
+            raise InputError(
+                f"{cal_path}: calibrated another checkpoint than {checkpoint}; "
+                f"remove {cal_path.parent} to calibrate again"
+            )
         pick = choose_scale(cal, "ours", threshold)
         joint = cal["methods"]["ours"]
         record["locations"] = cal["locations"]

@@ -257,3 +257,7 @@ def test_shipped_recipe_quick(tmp_path):
     again = ck.read_bytes()
     r = _run([*args, "--install"], REPO)  # a rerun: the calibrations skipped, the same file
     assert "$ hybrid-eval" not in r.stdout and ck.read_bytes() == again
+    # the kept calibrations are of those weights: another checkpoint in its place is refused
+    shutil.copy(REPO / "hybridpoint" / "weights" / "hybridpoint-aliked-n16.pt", ck)
+    r = subprocess.run([sys.executable, "-m", *args], cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 2 and "calibrated another checkpoint" in r.stderr, r.stderr[-2000:]

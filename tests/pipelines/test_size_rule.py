@@ -9,10 +9,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-import click
 import pytest
 import torch
 
+from hybridpoint.io import InputError
 from hybridpoint.models import HybridPoint, read_checkpoint
 from hybridpoint.models.aliked.model import HybridAliked, InferenceConfig
 from hybridpoint.models.aliked.net import AlikedNet
@@ -45,7 +45,7 @@ def test_the_scale_is_the_protocol_rule_on_the_rows_at_the_threshold():
     # a tie on MMS@3: the smaller scale
     tie = [row(2.0, 0.1, 0.4, 40.0), row(1.5, 0.1, 0.4, 40.0)]
     assert size_rule.choose_scale(calibration(tie, floor=10.0), "ours", 0.1)["chosen"]["scale"] == 1.5
-    with pytest.raises(click.ClickException, match="not on the calibration's grid"):
+    with pytest.raises(InputError, match="not on the calibration's grid"):  # one line, exit 2
         size_rule.choose_scale(calibration(rows, floor=1.0), "ours", 0.15)
 
 
